@@ -1,0 +1,111 @@
+"""`dvla-data`: a thin command line over the library's stages."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Build LeRobot datasets for multimodal chain-of-thought VLA policies.")
+console = Console(stderr=True)
+
+DEMO_OUT = Path("outputs/demo/robosuite_lift")
+
+
+def _lift_demo_file() -> Path:
+    import importlib.util
+
+    spec = importlib.util.find_spec("robosuite")
+    return Path(spec.origin).parent / "models" / "assets" / "demonstrations" / "lift" / "demo.hdf5"
+
+
+def _run_regenerate(config) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from dvla_data import lerobot_io, reports
+    from dvla_data.sim.envs import AssetsError
+    from dvla_data.sources.demo_files import DemoInputError
+    from dvla_data.stages.regenerate import RegenerateStage
+
+    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console)
+    try:
+        with progress:
+            outcome = RegenerateStage(config).run(progress=progress)
+    except (AssetsError, DemoInputError, lerobot_io.OutputExistsError, ValueError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        return 2
+    console.print(reports.regenerate_table(outcome.report))
+    console.print(reports.fidelity_table(outcome.report))
+    for error in outcome.errors:
+        where = error.get("source_file", "") + (f" [{error['demo_key']}]" if error.get("demo_key") else "")
+        console.print(f"[red]skipped[/red] {where}: {error['error']}")
+    if outcome.out is None:
+        console.print("[red]no dataset written: no demo was kept[/red]")
+        return 1
+    console.print(f"dataset: {outcome.out} ({outcome.report['totals']['kept']} episodes, {outcome.report['totals']['frames']} frames)")
+    console.print(f"report:  {outcome.out / lerobot_io.DVLA_META_DIR / 'regenerate_report.json'}")
+    return 0 if outcome.ok else 1
+
+
+@app.command()
+def regenerate(
+    raw: Annotated[Path, typer.Argument(help="A raw demo file (LIBERO <task>_demo.hdf5 or robosuite/robomimic demo.hdf5), or a folder of them.")],
+    out: Annotated[Path, typer.Option("--out", help="Output dataset folder.")],
+    resolution: Annotated[int, typer.Option(help="Camera image height and width.")] = 256,
+    noop_filter: Annotated[str, typer.Option("--noop-filter", help="openvla | at-rest | off | auto (openvla for LIBERO, at-rest for robosuite).")] = "auto",
+    rest_velocity: Annotated[float, typer.Option("--rest-velocity", help="at-rest: joint-velocity norm below which the simulation counts as still.")] = 1e-3,
+    settle_steps: Annotated[Optional[int], typer.Option("--settle-steps", help="Gripper-open no-op steps after reset (default: 10 for LIBERO, 0 for robosuite).")] = None,
+    libero_assets: Annotated[Optional[Path], typer.Option("--libero-assets", envvar="DVLA_LIBERO_ASSETS", help="LIBERO assets folder (never downloaded).")] = None,
+    workers: Annotated[int, typer.Option(help="Parallel replay processes; the output does not depend on it.")] = 1,
+    render_every_step: Annotated[bool, typer.Option("--render-every-step", help="Render every step in one pass, as OpenVLA's script (slower, same result).")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing output.")] = False,
+    resume: Annotated[bool, typer.Option(help="Continue an interrupted run without redoing finished demos.")] = False,
+) -> None:
+    """Replay raw LIBERO / robosuite demos in simulation into a LeRobot dataset."""
+    from dvla_data.stages.regenerate import RegenerateConfig
+
+    config = RegenerateConfig(
+        raw=raw.absolute(),
+        out=out,
+        resolution=resolution,
+        noop_filter=noop_filter,
+        rest_velocity=rest_velocity,
+        settle_steps=settle_steps,
+        libero_assets=libero_assets,
+        workers=workers,
+        render_every_step=render_every_step,
+        overwrite=overwrite,
+        resume=resume,
+    )
+    raise typer.Exit(_run_regenerate(config))
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="Where to write the demo dataset (replaced if present).")] = DEMO_OUT,
+    workers: Annotated[int, typer.Option(help="Parallel replay processes.")] = 2,
+) -> None:
+    """Regenerate the robosuite Lift human demos shipped inside robosuite into a LeRobot dataset."""
+    from dvla_data import lerobot_io
+    from dvla_data.stages.regenerate import RegenerateConfig
+
+    raw = _lift_demo_file()
+    console.print(f"demo input: {raw} (robosuite's Lift human demonstrations)")
+    code = _run_regenerate(RegenerateConfig(raw=raw, out=out, workers=workers, overwrite=True))
+    if code == 0:
+        dataset = lerobot_io.load_dataset(out.absolute())
+        console.print(
+            f"loaded with lerobot: {dataset.num_episodes} episodes, {dataset.num_frames} frames at {dataset.fps} fps; "
+            f"features: {', '.join(dataset.features)}"
+        )
+    raise typer.Exit(code)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""The compact trainer and evaluator (`dvla`)."""
