@@ -28,8 +28,13 @@ VIDEO_BACKEND = "pyav"  # torchcodec needs system FFmpeg libraries; pyav ships i
 
 
 def _quiet_lerobot() -> None:
-    # lerobot warns at import that torchcodec cannot load; we choose pyav explicitly.
+    # lerobot warns at import that torchcodec cannot load (we choose pyav explicitly), draws
+    # tqdm bars inside our own progress display, and lets FFmpeg log every mp4 remux.
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
+    os.environ.setdefault("TQDM_DISABLE", "1")
+    import av.logging
+
+    av.logging.set_level(av.logging.ERROR)
 
 
 def repo_id_for(root: Path) -> str:

@@ -67,6 +67,13 @@ def _quat_to_axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
     return np.asarray(quat2axisangle(np.array(quat_xyzw, dtype=np.float64)), dtype=np.float64)
 
 
+def _joint_pos(obs: dict) -> np.ndarray:
+    if "robot0_joint_pos" in obs:
+        return np.asarray(obs["robot0_joint_pos"], dtype=np.float64)
+    # robosuite's own tasks return only cos/sin of the joints (sampled at the same instant).
+    return np.arctan2(obs["robot0_joint_pos_sin"], obs["robot0_joint_pos_cos"])
+
+
 @dataclass
 class Observation:
     images: dict[str, np.ndarray]  # camera -> HxWx3 uint8, as robosuite returns it (OpenGL: upside down)
@@ -143,7 +150,7 @@ class SimEnv:
             eef_pos=np.asarray(obs["robot0_eef_pos"], dtype=np.float64),
             eef_axis_angle=_quat_to_axis_angle(obs["robot0_eef_quat"]),
             gripper_qpos=np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64),
-            joint_pos=np.asarray(obs["robot0_joint_pos"], dtype=np.float64),
+            joint_pos=_joint_pos(obs),
         )
 
     def close(self) -> None:

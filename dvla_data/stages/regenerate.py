@@ -201,16 +201,16 @@ class RegenerateStage:
         executor = executor or LocalExecutor(config.workers)
         started = time.perf_counter()
         files, file_errors = self._discover()
+        if any(f.layout == LIBERO for f in files):
+            from dvla_data.sim.envs import resolve_libero_assets
+
+            resolve_libero_assets(config.libero_assets)  # fail before any work, with the fix
         output = lerobot_io.StagedOutput.prepare(config.out, overwrite=config.overwrite, resume=config.resume)
         if config.resume and output.published and not output.staging.joinpath("config.json").exists():
             shutil.rmtree(output.staging, ignore_errors=True)
             report = lerobot_io.read_meta_json(output.out, "regenerate_report")
             return RegenerateOutcome(out=output.out, report=report, errors=report["errors"])
         self._check_settings(output.staging)
-        if any(f.layout == LIBERO for f in files):
-            from dvla_data.sim.envs import resolve_libero_assets
-
-            resolve_libero_assets(config.libero_assets)  # fail before any work, with the fix
 
         jobs = [
             DemoJob(index=i, file=f, demo_key=key, config=config, staging=output.staging)
