@@ -11,6 +11,13 @@ from rich.console import Console
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Build LeRobot datasets for multimodal chain-of-thought VLA policies.")
 console = Console(stderr=True)
 
+
+def _say(label: str, style: str, message: str) -> None:
+    # Paths and demo keys like "[demo_1]" are data, not rich markup; long paths must not wrap.
+    from rich.text import Text
+
+    console.print(Text.assemble((label, style), " ", message), soft_wrap=True)
+
 DEMO_OUT = Path("outputs/demo/robosuite_lift")
 
 
@@ -34,18 +41,19 @@ def _run_regenerate(config) -> int:
         with progress:
             outcome = RegenerateStage(config).run(progress=progress)
     except (AssetsError, DemoInputError, lerobot_io.OutputExistsError, ValueError) as err:
-        console.print(f"[red]error:[/red] {err}")
+        _say("error:", "red", str(err))
         return 2
     console.print(reports.regenerate_table(outcome.report))
     console.print(reports.fidelity_table(outcome.report))
     for error in outcome.errors:
         where = error.get("source_file", "") + (f" [{error['demo_key']}]" if error.get("demo_key") else "")
-        console.print(f"[red]skipped[/red] {where}: {error['error']}")
+        _say("skipped", "red", f"{where}: {error['error']}")
     if outcome.out is None:
-        console.print("[red]no dataset written: no demo was kept[/red]")
+        _say("no dataset written:", "red", "no demo was kept")
         return 1
-    console.print(f"dataset: {outcome.out} ({outcome.report['totals']['kept']} episodes, {outcome.report['totals']['frames']} frames)")
-    console.print(f"report:  {outcome.out / lerobot_io.DVLA_META_DIR / 'regenerate_report.json'}")
+    totals = outcome.report["totals"]
+    _say("dataset:", "green", f"{outcome.out} ({totals['kept']} episodes, {totals['frames']} frames)")
+    _say("report: ", "green", str(outcome.out / lerobot_io.DVLA_META_DIR / "regenerate_report.json"))
     return 0 if outcome.ok else 1
 
 
@@ -92,13 +100,14 @@ def demo(
     from dvla_data.stages.regenerate import RegenerateConfig
 
     raw = _lift_demo_file()
-    console.print(f"demo input: {raw} (robosuite's Lift human demonstrations)")
+    _say("demo input:", "bold", f"{raw} (robosuite's Lift human demonstrations)")
     code = _run_regenerate(RegenerateConfig(raw=raw, out=out, workers=workers, overwrite=True))
     if code == 0:
         dataset = lerobot_io.load_dataset(out.absolute())
-        console.print(
-            f"loaded with lerobot: {dataset.num_episodes} episodes, {dataset.num_frames} frames at {dataset.fps} fps; "
-            f"features: {', '.join(dataset.features)}"
+        _say(
+            "loaded with lerobot:",
+            "green",
+            f"{dataset.num_episodes} episodes, {dataset.num_frames} frames at {dataset.fps} fps; features: {', '.join(dataset.features)}",
         )
     raise typer.Exit(code)
 

@@ -15,7 +15,11 @@ from dataclasses import dataclass
 from typing import Any
 
 
-def _worker_init() -> None:
+def _worker_init(threads: int) -> None:
+    # Share the cores between workers instead of every worker's renderer (Mesa llvmpipe) and
+    # encoder claiming them all.
+    for var in ("LP_NUM_THREADS", "OMP_NUM_THREADS"):
+        os.environ.setdefault(var, str(threads))
     # Simulator render contexts (EGL) raise noisy errors when garbage-collected after EGL has
     # shut down; a finished worker has nothing left to flush, so it leaves without that teardown.
     atexit.register(os._exit, 0)
@@ -40,7 +44,9 @@ class LocalExecutor:
         if not jobs:
             return
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), mp_context=context, initializer=_worker_init) as pool:
+        workers = min(self.workers, len(jobs))
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init, initargs=(threads,)) as pool:
             pending: dict[Future, Any] = {pool.submit(fn, job): job for job in jobs}
             while pending:
                 done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)

@@ -32,6 +32,7 @@ def _quiet_lerobot() -> None:
     # tqdm bars inside our own progress display, and lets FFmpeg log every mp4 remux.
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
     os.environ.setdefault("TQDM_DISABLE", "1")
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1: errors only
     import av.logging
 
     av.logging.set_level(av.logging.ERROR)
@@ -97,6 +98,8 @@ def write_dataset(root: Path, spec: DatasetSpec, episodes: Iterator[tuple[Mappin
         robot_type=spec.robot_type,
         use_videos=True,
         video_backend=VIDEO_BACKEND,
+        # Encode frames as they arrive instead of writing a PNG per frame first.
+        streaming_encoding=True,
     )
     count = 0
     try:
