@@ -40,7 +40,8 @@ def fidelity_table(report: dict[str, Any]):
 
     versions = ", ".join(f"{k} {v}" for k, v in report["versions"].items())
     table = Table(title=f"replay fidelity vs recorded states ({versions})")
-    for column in ("demo", "status", "max object err (m)", "final object err (m)", "max joint err (rad)"):
+    table.add_column("demo", overflow="fold")  # file names are long: fold, never cut
+    for column in ("status", "max object err (m)", "final object err (m)", "max joint err (rad)"):
         table.add_column(column)
     for demo in report["demos"]:
         fid = demo.get("fidelity") or {}
