@@ -9,7 +9,6 @@ resumes demo by demo; at the end the episodes are merged in input order and publ
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import time
