@@ -145,6 +145,41 @@ def load_dataset(root: Path, **kwargs: Any):
     return LeRobotDataset(repo_id_for(root), root=Path(root), video_backend=VIDEO_BACKEND, **kwargs)
 
 
+def read_info(root: Path) -> dict[str, Any]:
+    """The dataset's `meta/info.json` (fps, features, counts)."""
+    return json.loads((Path(root) / "meta" / "info.json").read_text())
+
+
+def read_columns(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
+    """Non-video columns of every frame, read straight from the parquet files (no decoding,
+    no per-frame `__getitem__`), in dataset order. `episode_index`, `frame_index` and `index`
+    always come along. Vector features come back as 2-D arrays [frames, dim]."""
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    features = read_info(root)["features"]
+    unknown = [c for c in columns if c not in features or features[c]["dtype"] == "video"]
+    if unknown:
+        readable = sorted(k for k, f in features.items() if f["dtype"] != "video")
+        raise KeyError(f"{root}: no column {', '.join(map(repr, unknown))}; the dataset has {', '.join(readable)}")
+    wanted = list(dict.fromkeys(["index", "episode_index", "frame_index", *columns]))
+    files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{root}: no parquet files under data/")
+    table = pq.ParquetDataset(files).read(columns=wanted).sort_by("index")
+    out: dict[str, np.ndarray] = {}
+    for name in wanted:
+        column = table.column(name)
+        if features[name]["dtype"] == "string":
+            out[name] = np.asarray(column.to_pylist(), dtype=object)
+            continue
+        values = column.to_numpy(zero_copy_only=False)
+        if values.dtype == object:  # fixed-size list column: one array per frame
+            values = np.stack(values)
+        out[name] = values
+    return out
+
+
 def is_dataset(root: Path) -> bool:
     return (Path(root) / "meta" / "info.json").is_file()
 

@@ -14,4 +14,4 @@ if ! command -v "$PY" >/dev/null 2>&1 || ! "$PY" -c 'import sys; assert sys.vers
 fi
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e '.[test]'
+.venv/bin/python -m pip install -q -e '.[test,ray]'

@@ -24,10 +24,27 @@ def libero_assets() -> Path:
 
 
 @pytest.fixture(scope="session")
-def lift_demo_file() -> Path:
-    from dvla_data.cli import _lift_demo_file
+def libero_regenerated(tmp_path_factory, libero_raw, libero_assets):
+    """The LIBERO fixture regenerated once per test session with the defaults (3 episodes,
+    405 frames); its `.out` is the dataset. Read-only: copy it before changing it."""
+    from dvla_data.stages.regenerate import RegenerateConfig, RegenerateStage
 
-    return _lift_demo_file()
+    out = tmp_path_factory.mktemp("libero") / "dataset"
+    return RegenerateStage(RegenerateConfig(raw=libero_raw, out=out, libero_assets=libero_assets, workers=2)).run()
+
+
+@pytest.fixture(scope="session")
+def libero_dataset(libero_regenerated) -> Path:
+    """Path of the session's regenerated LIBERO dataset (read-only)."""
+    assert libero_regenerated.ok, libero_regenerated.errors
+    return libero_regenerated.out
+
+
+@pytest.fixture(scope="session")
+def lift_demo_file() -> Path:
+    from dvla_data.sources.demo_files import robosuite_lift_demo_file
+
+    return robosuite_lift_demo_file()
 
 
 def copy_demos(src: Path, dst: Path, keys: dict[str, str], drop: dict[str, list[str]] | None = None) -> Path:

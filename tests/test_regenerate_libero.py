@@ -24,10 +24,8 @@ def openvla_kept_steps(actions: np.ndarray) -> list[int]:
 
 
 @pytest.fixture(scope="module")
-def libero_run(tmp_path_factory, libero_raw, libero_assets):
-    out = tmp_path_factory.mktemp("libero") / "dataset"
-    outcome = RegenerateStage(RegenerateConfig(raw=libero_raw, out=out, libero_assets=libero_assets, workers=2)).run()
-    return outcome
+def libero_run(libero_regenerated):
+    return libero_regenerated
 
 
 def decoded(dataset, key: str) -> np.ndarray:

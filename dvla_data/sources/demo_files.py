@@ -182,3 +182,11 @@ def load_demo(path: Path, key: str) -> Demo:
     if not np.isfinite(actions).all():
         raise DemoInputError(path, "'actions' holds NaN or inf", demo=key)
     return Demo(file=Path(path), key=key, actions=actions, states=states, model_file=model_file)
+
+
+def robosuite_lift_demo_file() -> Path:
+    """robosuite's three Lift human demonstrations, shipped inside the robosuite package."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("robosuite")
+    return Path(spec.origin).parent / "models" / "assets" / "demonstrations" / "lift" / "demo.hdf5"

@@ -1,4 +1,4 @@
-"""`dvla-data`: a thin command line over the library's stages."""
+"""`dvla-data regenerate` and `dvla-data demo`."""
 
 from __future__ import annotations
 
@@ -6,26 +6,10 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Build LeRobot datasets for multimodal chain-of-thought VLA policies.")
-console = Console(stderr=True)
-
-
-def _say(label: str, style: str, message: str) -> None:
-    # Paths and demo keys like "[demo_1]" are data, not rich markup; long paths must not wrap.
-    from rich.text import Text
-
-    console.print(Text.assemble((label, style), " ", message), soft_wrap=True)
+from dvla_data.cli._console import console, say
 
 DEMO_OUT = Path("outputs/demo/robosuite_lift")
-
-
-def _lift_demo_file() -> Path:
-    import importlib.util
-
-    spec = importlib.util.find_spec("robosuite")
-    return Path(spec.origin).parent / "models" / "assets" / "demonstrations" / "lift" / "demo.hdf5"
 
 
 def _run_regenerate(config) -> int:
@@ -41,23 +25,22 @@ def _run_regenerate(config) -> int:
         with progress:
             outcome = RegenerateStage(config).run(progress=progress)
     except (AssetsError, DemoInputError, lerobot_io.OutputExistsError, ValueError) as err:
-        _say("error:", "red", str(err))
+        say("error:", "red", str(err))
         return 2
     console.print(reports.regenerate_table(outcome.report))
     console.print(reports.fidelity_table(outcome.report))
     for error in outcome.errors:
         where = error.get("source_file", "") + (f" [{error['demo_key']}]" if error.get("demo_key") else "")
-        _say("skipped", "red", f"{where}: {error['error']}")
+        say("skipped", "red", f"{where}: {error['error']}")
     if outcome.out is None:
-        _say("no dataset written:", "red", "no demo was kept")
+        say("no dataset written:", "red", "no demo was kept")
         return 1
     totals = outcome.report["totals"]
-    _say("dataset:", "green", f"{outcome.out} ({totals['kept']} episodes, {totals['frames']} frames)")
-    _say("report: ", "green", str(outcome.out / lerobot_io.DVLA_META_DIR / "regenerate_report.json"))
+    say("dataset:", "green", f"{outcome.out} ({totals['kept']} episodes, {totals['frames']} frames)")
+    say("report: ", "green", str(outcome.out / lerobot_io.DVLA_META_DIR / "regenerate_report.json"))
     return 0 if outcome.ok else 1
 
 
-@app.command()
 def regenerate(
     raw: Annotated[Path, typer.Argument(help="A raw demo file (LIBERO <task>_demo.hdf5 or robosuite/robomimic demo.hdf5), or a folder of them.")],
     out: Annotated[Path, typer.Option("--out", help="Output dataset folder.")],
@@ -90,21 +73,21 @@ def regenerate(
     raise typer.Exit(_run_regenerate(config))
 
 
-@app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Where to write the demo dataset (replaced if present).")] = DEMO_OUT,
     workers: Annotated[int, typer.Option(help="Parallel replay processes.")] = 2,
 ) -> None:
     """Regenerate the robosuite Lift human demos shipped inside robosuite into a LeRobot dataset."""
     from dvla_data import lerobot_io
+    from dvla_data.sources.demo_files import robosuite_lift_demo_file
     from dvla_data.stages.regenerate import RegenerateConfig
 
-    raw = _lift_demo_file()
-    _say("demo input:", "bold", f"{raw} (robosuite's Lift human demonstrations)")
+    raw = robosuite_lift_demo_file()
+    say("demo input:", "bold", f"{raw} (robosuite's Lift human demonstrations)")
     code = _run_regenerate(RegenerateConfig(raw=raw, out=out, workers=workers, overwrite=True))
     if code == 0:
         dataset = lerobot_io.load_dataset(out.absolute())
-        _say(
+        say(
             "loaded with lerobot:",
             "green",
             f"{dataset.num_episodes} episodes, {dataset.num_frames} frames at {dataset.fps} fps; features: {', '.join(dataset.features)}",
@@ -112,9 +95,6 @@ def demo(
     raise typer.Exit(code)
 
 
-def main() -> None:
-    app()
-
-
-if __name__ == "__main__":
-    main()
+def register(app: typer.Typer) -> None:
+    app.command()(regenerate)
+    app.command()(demo)

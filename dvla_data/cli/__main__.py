@@ -1,0 +1,3 @@
+from dvla_data.cli import main
+
+main()

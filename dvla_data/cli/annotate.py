@@ -1,0 +1,9 @@
+"""`dvla-data annotate` (being built)."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Adds this module's commands to `app`."""
