@@ -1,14 +1,16 @@
 """Simulator environments for replaying demos: LIBERO (via hf-libero) and robosuite.
 
 Both are robosuite environments underneath. `SimEnv` gives the replay code one small interface
-and a camera gate: robosuite renders camera observations inside `env.step` (at the first physics
-substep of each control step), so to render only the frames we keep, and get exactly the pixels
-a render-every-step replay gets, we leave robosuite's sampling alone and switch the camera
-sensors themselves on and off.
+and a camera gate. robosuite renders camera observations inside `env.step`, right after a
+physics substep, when the scene's kinematics are those of the state *before* that substep. To
+render only the frames we keep, and get exactly the pixels a render-every-step replay gets, the
+gate can instead *capture* that state (cheap: qpos and mocap poses) and render it later with the
+same camera sensor, with no second physics replay.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from collections.abc import Callable
@@ -74,6 +76,15 @@ def _joint_pos(obs: dict) -> np.ndarray:
     return np.arctan2(obs["robot0_joint_pos_sin"], obs["robot0_joint_pos_cos"])
 
 
+@dataclass(frozen=True)
+class KinematicState:
+    """What a camera image depends on: joint positions and mocap poses."""
+
+    qpos: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+
+
 @dataclass
 class Observation:
     images: dict[str, np.ndarray]  # camera -> HxWx3 uint8, as robosuite returns it (OpenGL: upside down)
@@ -81,6 +92,7 @@ class Observation:
     eef_axis_angle: np.ndarray
     gripper_qpos: np.ndarray
     joint_pos: np.ndarray
+    camera_state: KinematicState | None = None  # with capture on: the state its images show
 
 
 class SimEnv:
@@ -100,32 +112,76 @@ class SimEnv:
         self._keepalive = keepalive  # e.g. LIBERO's wrapper, which owns the env
         self.resolution = resolution
         self.render_enabled = True
+        self.capture_enabled = False
         self.frames_rendered = 0
         self._blank = np.zeros((resolution, resolution, 3), dtype=np.uint8)
+        self._camera_sensors: dict[str, Callable[[dict], np.ndarray]] = {}
+        self._kinematics: KinematicState | None = None  # the state data's kinematics describe
+        self._captured: KinematicState | None = None
 
     # -- camera gate ------------------------------------------------------------------------
     def _gate_cameras(self) -> None:
         for cam in CAMERAS:
             observable = self._inner._observables[f"{cam}_image"]
             render = observable._sensor
+            self._camera_sensors[cam] = render
 
             def gated(obs_cache, render=render):
-                if not self.render_enabled:
-                    return self._blank
-                self.frames_rendered += 1
-                return render(obs_cache)
+                if self.render_enabled:
+                    self.frames_rendered += 1
+                    return render(obs_cache)
+                if self.capture_enabled:
+                    self._captured = self._kinematics
+                return self._blank
 
             gated.__modality__ = render.__modality__
             observable._sensor = gated
+        self._track_kinematics()
+
+    def _track_kinematics(self) -> None:
+        # mj_forward computes kinematics for the current qpos; mj_step computes them for the
+        # qpos it starts from, then integrates. A camera sensor called after either one sees
+        # the state remembered here.
+        sim = self._inner.sim
+        forward, step = sim.forward, sim.step
+
+        def snapshot() -> KinematicState:
+            data = sim.data
+            return KinematicState(data.qpos.copy(), data.mocap_pos.copy(), data.mocap_quat.copy())
+
+        def tracked_forward() -> None:
+            forward()
+            self._kinematics = snapshot()
+
+        def tracked_step() -> None:
+            self._kinematics = snapshot()
+            step()
+
+        sim.forward, sim.step = tracked_forward, tracked_step
+
+    def render_captured(self, state: KinematicState) -> dict[str, np.ndarray]:
+        """Render every camera at a captured state, with the sensors robosuite steps with.
+        Leaves the simulation at that state."""
+        sim = self._inner.sim
+        data = sim.data
+        data.qpos[:] = state.qpos
+        data.mocap_pos[:] = state.mocap_pos
+        data.mocap_quat[:] = state.mocap_quat
+        sim.forward()
+        self.frames_rendered += len(CAMERAS)
+        return {cam: np.asarray(sensor(self._inner._obs_cache)) for cam, sensor in self._camera_sensors.items()}
 
     # -- stepping -----------------------------------------------------------------------------
     def reset_to(self, state: np.ndarray, model_file: str | None) -> Observation:
         self._reset_model(model_file)
-        # A reset rebuilds the observables' sensors, so the gate goes back on after each one.
+        # A reset rebuilds the simulation and the observables' sensors, so the gate goes back
+        # on after each one.
         self._gate_cameras()
+        self._captured = None
         return self._observation(self._set_state(state))
 
     def step(self, action: np.ndarray) -> Observation:
+        self._captured = None
         obs, _, _, _ = self._inner.step(np.asarray(action, dtype=np.float64))
         return self._observation(obs)
 
@@ -151,6 +207,7 @@ class SimEnv:
             eef_axis_angle=_quat_to_axis_angle(obs["robot0_eef_quat"]),
             gripper_qpos=np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64),
             joint_pos=_joint_pos(obs),
+            camera_state=self._captured,
         )
 
     def close(self) -> None:
@@ -188,10 +245,14 @@ def _make_libero_env(demo_file: DemoFile, resolution: int, libero_assets: Path |
 def _bddl_path(demo_file: DemoFile) -> Path:
     # The task definition the demos were recorded with travels in the file; prefer it.
     if demo_file.bddl_file_content:
-        handle = tempfile.NamedTemporaryFile("w", suffix=".bddl", prefix="dvla_", delete=False)
-        with handle:
-            handle.write(demo_file.bddl_file_content)
-        return Path(handle.name)
+        # LIBERO reads the task from a path; one file per distinct task, reused across runs.
+        digest = hashlib.sha256(demo_file.bddl_file_content.encode()).hexdigest()[:16]
+        path = Path(tempfile.gettempdir()) / f"dvla_task_{digest}.bddl"
+        if not path.is_file():
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            tmp.write_text(demo_file.bddl_file_content)
+            tmp.replace(path)
+        return path
     from libero.libero import get_libero_path
 
     name = demo_file.bddl_file_name or ""

@@ -4,9 +4,10 @@ Reset to the demo's first state, let the scene settle, then execute the recorded
 skipping no-ops (they are neither executed nor recorded). Each kept step records the
 observation *before* its action.
 
-Three modes share one loop, so they cannot drift apart:
-- `physics`: cameras off; decides the no-op mask and success, measures replay fidelity.
-- `render`: given that mask, renders exactly the observations of kept steps.
+Two modes share one loop, so they cannot drift apart:
+- `physics`: cameras off; decides the no-op mask and success, measures replay fidelity, and
+  captures the simulation state each kept observation's images show; `render_kept` then renders
+  only those, for successful demos, with no second physics replay.
 - `every`: renders every step and decides the mask on the way (OpenVLA's script; the baseline).
 """
 
@@ -21,7 +22,7 @@ from dvla_data.sim.envs import CAMERAS, Observation, SimEnv
 from dvla_data.sources.demo_files import Demo
 from dvla_data.stages.noop_filter import NoopFilter
 
-PHYSICS, RENDER, EVERY = "physics", "render", "every"
+PHYSICS, EVERY = "physics", "every"
 LIBERO_SETTLE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # gripper-open no-op
 
 
@@ -50,7 +51,7 @@ class ReplayResult:
     keep: np.ndarray  # bool per recorded action
     success: bool
     fidelity: Fidelity | None
-    frames: dict[str, list] = field(default_factory=dict)  # EVERY / RENDER: recorded kept steps
+    frames: dict[str, list] = field(default_factory=dict)  # per kept step: images or camera states, state, action
 
     @property
     def noops(self) -> int:
@@ -88,63 +89,64 @@ def replay(
     demo: Demo,
     settings: ReplaySettings,
     mode: str,
-    keep: np.ndarray | None = None,
     on_step: Callable[[], None] | None = None,
 ) -> ReplayResult:
+    """Replay `demo` in `env`. PHYSICS records kept steps without images, but with the state each
+    observation's images show (`render_kept` renders them later); EVERY renders every step."""
+    if mode not in (PHYSICS, EVERY):
+        raise ValueError(f"unknown replay mode {mode!r}")
     actions, states = demo.actions, demo.states
-    steps = len(actions)
-    decide = keep is None
-    if decide:
-        keep = np.zeros(steps, dtype=bool)
-    elif mode != RENDER:
-        raise ValueError("a given keep mask is only for render mode")
-    elif len(keep) != steps:
-        raise ValueError(f"keep mask has {len(keep)} entries for {steps} actions")
-    # In render mode, the observation after a step is needed only if a kept action follows.
-    kept_after = np.zeros(steps + 1, dtype=bool)
-    if not decide:
-        kept_after[:-1] = np.flip(np.cumsum(np.flip(keep)) > 0)
-
-    def camera_on(next_index: int) -> bool:
-        return mode == EVERY or (mode == RENDER and bool(kept_after[next_index]))
-
-    probe = _FidelityProbe(env, states.shape[1]) if mode == PHYSICS else None
-    fidelity = Fidelity() if probe is not None and probe.usable else None
+    keep = np.zeros(len(actions), dtype=bool)
+    probe = _FidelityProbe(env, states.shape[1])
+    fidelity = Fidelity() if probe.usable else None
     frames: dict[str, list] = {}
 
-    env.render_enabled = camera_on(0) and settings.settle_steps == 0
+    env.render_enabled = mode == EVERY
+    env.capture_enabled = mode == PHYSICS
     obs = env.reset_to(states[0], demo.model_file)
-    for i in range(settings.settle_steps):
-        env.render_enabled = mode == EVERY or (camera_on(0) and i == settings.settle_steps - 1)
+    for _ in range(settings.settle_steps):
         obs = env.step(np.asarray(settings.settle_action))
 
     last_kept: np.ndarray | None = None
-    for t in range(steps):
-        action = actions[t]
-        if decide:
-            keep[t] = not settings.noop_filter.is_noop(action, last_kept, env.qvel)
+    for t, action in enumerate(actions):
+        keep[t] = not settings.noop_filter.is_noop(action, last_kept, env.qvel)
         if not keep[t]:
             continue
         last_kept = action
-        if mode != PHYSICS:
-            _record(frames, obs, action, t)
+        _record(frames, obs, action, t)
         if fidelity is not None:
             obj, robot = probe.errors(env.qpos, states[t])
             fidelity.max_object_pos_error_m = max(fidelity.max_object_pos_error_m, obj)
             fidelity.max_robot_joint_error_rad = max(fidelity.max_robot_joint_error_rad, robot)
             fidelity.final_object_pos_error_m, fidelity.final_robot_joint_error_rad = obj, robot
-        env.render_enabled = camera_on(t + 1)
         obs = env.step(action)
         if on_step is not None:
             on_step()
     return ReplayResult(keep=keep, success=env.success(), fidelity=fidelity, frames=frames)
 
 
+def render_kept(env: SimEnv, result: ReplayResult, on_frame: Callable[[], None] | None = None) -> None:
+    """Fill in the images of a PHYSICS replay's kept steps from their captured states."""
+    for state in result.frames.pop("camera_state"):
+        images = env.render_captured(state)
+        for cam in CAMERAS:
+            result.frames.setdefault(cam, []).append(_upright(images[cam]))
+        if on_frame is not None:
+            on_frame()
+
+
+def _upright(image: np.ndarray) -> np.ndarray:
+    # robosuite renders in OpenGL order (bottom row first): rotate 180 degrees to upright,
+    # the convention of the public LeRobot / openpi LIBERO datasets.
+    return np.ascontiguousarray(image[::-1, ::-1])
+
+
 def _record(frames: dict[str, list], obs: Observation, action: np.ndarray, step: int) -> None:
-    for cam in CAMERAS:
-        # robosuite renders in OpenGL order (bottom row first): rotate 180 degrees to upright,
-        # the convention of the public LeRobot / openpi LIBERO datasets.
-        frames.setdefault(cam, []).append(np.ascontiguousarray(obs.images[cam][::-1, ::-1]))
+    if obs.camera_state is not None:
+        frames.setdefault("camera_state", []).append(obs.camera_state)
+    else:
+        for cam in CAMERAS:
+            frames.setdefault(cam, []).append(_upright(obs.images[cam]))
     frames.setdefault("state", []).append(np.concatenate([obs.eef_pos, obs.eef_axis_angle, obs.gripper_qpos]))
     frames.setdefault("joint_pos", []).append(obs.joint_pos)
     frames.setdefault("action", []).append(np.asarray(action))

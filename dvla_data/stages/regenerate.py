@@ -1,14 +1,16 @@
 """`regenerate`: replay raw LIBERO / robosuite demos in simulation into one LeRobot dataset.
 
-Per demo, in a worker process: a camera-less replay decides the no-op mask and success and
-measures fidelity (physics is several times cheaper than rendering); only successful demos are
-replayed again with the cameras on, rendering only kept steps. Each kept demo becomes a
+Per demo, in a worker process: a camera-less replay decides the no-op mask and success,
+measures fidelity and captures the simulation state each kept observation shows (physics is
+several times cheaper than rendering); then only successful demos' kept steps are rendered,
+from those states, with no second replay. Each kept demo becomes a
 one-episode dataset in the staging folder with a result record beside it, so a killed run
 resumes demo by demo; at the end the episodes are merged in input order and published whole.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -19,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from dvla_data import lerobot_io
-from dvla_data.executors import LocalExecutor
+from dvla_data.executors import LocalExecutor, ShardFailure
 from dvla_data.reports import validate_report
 from dvla_data.sources.demo_files import LIBERO, DemoFile, DemoInputError, find_demo_files, load_demo, open_demo_file
 from dvla_data.stages.noop_filter import AT_REST, OPENVLA, NoopFilter
@@ -120,16 +122,15 @@ def _report_progress(job: DemoJob, *message: Any) -> None:
         job.progress.put((job.index, *message))
 
 
+def _job_record(job: DemoJob) -> dict[str, Any]:
+    return {"index": job.index, "source_file": str(job.file.path), "demo_key": job.demo_key, "task": job.file.task}
+
+
 def process_demo(job: DemoJob) -> dict[str, Any]:
     """Replay one demo; write its episode dataset if kept. Returns its result record."""
-    from dvla_data.sim.replay import EVERY, PHYSICS, RENDER, ReplaySettings, replay
+    from dvla_data.sim.replay import EVERY, PHYSICS, ReplaySettings, render_kept, replay
 
-    record: dict[str, Any] = {
-        "index": job.index,
-        "source_file": str(job.file.path),
-        "demo_key": job.demo_key,
-        "task": job.file.task,
-    }
+    record = _job_record(job)
     started = time.perf_counter()
     try:
         demo = load_demo(job.file.path, job.demo_key)
@@ -137,21 +138,21 @@ def process_demo(job: DemoJob) -> dict[str, Any]:
         settings = ReplaySettings(noop_filter=job.filter(), settle_steps=job.settle_steps())
         record.update(noop_filter=settings.noop_filter.kind, raw_steps=len(demo.actions))
         tick = lambda: _report_progress(job, "advance", 1)  # noqa: E731
-        _report_progress(job, "start", "physics", len(demo.actions))
-        physics = replay(env, demo, settings, PHYSICS, on_step=tick)
-        record.update(noops_dropped=physics.noops, fidelity=physics.fidelity.as_dict() if physics.fidelity else None)
-        if not physics.success:
+        env.frames_rendered = 0
+        if job.config.render_every_step:
+            _report_progress(job, "start", "render every step", len(demo.actions))
+            result = replay(env, demo, settings, EVERY, on_step=tick)
+        else:
+            _report_progress(job, "start", "physics", len(demo.actions))
+            result = replay(env, demo, settings, PHYSICS, on_step=tick)
+            if result.success:
+                _report_progress(job, "start", "render", int(result.keep.sum()))
+                render_kept(env, result, on_frame=tick)
+        record.update(noops_dropped=result.noops, fidelity=result.fidelity.as_dict() if result.fidelity else None)
+        if not result.success:
             record.update(status=FAILED_REPLAY, frames=0)
         else:
-            _report_progress(job, "start", "render", int(physics.keep.sum()))
-            env.frames_rendered = 0
-            if job.config.render_every_step:
-                rendered = replay(env, demo, settings, EVERY, on_step=tick)
-            else:
-                rendered = replay(env, demo, settings, RENDER, keep=physics.keep, on_step=tick)
-            if rendered.success != physics.success or not np.array_equal(rendered.keep, physics.keep):
-                raise RuntimeError("the rendered replay diverged from the physics replay (non-deterministic simulation)")
-            frames = _episode_arrays(rendered.frames)
+            frames = _episode_arrays(result.frames)
             spec = dataset_spec(job.config.resolution, controller_fps(job.file), frames[JOINT_FEATURE].shape[1])
             with lerobot_io.fresh_dir(job.episode_dir) as root:
                 lerobot_io.write_dataset(root, spec, iter([(frames, job.file.task)]))
@@ -217,9 +218,13 @@ class RegenerateStage:
         ]
         records = self._resumed_records(jobs)
         todo = [job for job in jobs if job.index not in records]
-        with _ProgressRelay(progress, len(jobs), len(records)) as relay:
+        with _ProgressRelay(progress, len(jobs), len(records), executor) as relay:
             todo = [replace(job, progress=relay.queue) for job in todo]
-            for _, record in executor.run(process_demo, todo, poll=relay.drain):
+            for job, record in executor.run(process_demo, todo, poll=relay.drain):
+                if isinstance(record, ShardFailure):
+                    # The worker died on every attempt: whatever it left in staging is ignored.
+                    record = {**_job_record(job), "status": ERROR, "error": record.error, "attempts": record.attempts, "seconds": 0.0}
+                    relay.finished(job.index)
                 records[record["index"]] = record
         ordered = [records[job.index] for job in jobs]
         errors = file_errors + [_error_entry(r) for r in ordered if r["status"] == ERROR]
@@ -335,19 +340,18 @@ def build_report(config, files, records, errors, seconds) -> dict[str, Any]:
 
 
 class _ProgressRelay:
-    """Carries workers' per-demo progress (through a queue) to the driver's progress bars."""
+    """Carries workers' per-demo progress (through the executor's queue) to the driver's bars."""
 
-    def __init__(self, progress, total: int, done: int):
+    def __init__(self, progress, total: int, done: int, executor):
         self.progress = progress
         self.total, self.done = total, done
+        self.executor = executor
         self.queue = None
+        self._stack = contextlib.ExitStack()
 
     def __enter__(self) -> "_ProgressRelay":
         if self.progress is not None:
-            import multiprocessing
-
-            self._manager = multiprocessing.get_context("spawn").Manager()
-            self.queue = self._manager.Queue()
+            self.queue = self._stack.enter_context(self.executor.progress_queue())
             self.overall = self.progress.add_task("demos", total=self.total, completed=self.done)
             self.bars: dict[int, Any] = {}
         return self
@@ -365,11 +369,16 @@ class _ProgressRelay:
             elif kind == "advance" and index in self.bars:
                 self.progress.advance(self.bars[index], rest[0])
             elif kind == "done":
-                if index in self.bars:
-                    self.progress.remove_task(self.bars.pop(index))
-                self.progress.advance(self.overall, 1)
+                self.finished(index)
+
+    def finished(self, index: int) -> None:
+        if self.queue is None:
+            return
+        if index in self.bars:
+            self.progress.remove_task(self.bars.pop(index))
+        self.progress.advance(self.overall, 1)
 
     def __exit__(self, *exc) -> None:
         if self.queue is not None:
             self.drain()
-            self._manager.shutdown()
+        self._stack.close()
