@@ -17,10 +17,12 @@ import atexit
 import contextlib
 import multiprocessing
 import os
+import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 LOCAL, RAY = "local", "ray"
@@ -52,11 +54,16 @@ def _threads_per_worker(workers: int) -> int:
     return max(1, (os.cpu_count() or 1) // workers)
 
 
+def _call_marked(fn: Callable[[Any], Any], started: Path, job: Any) -> Any:
+    started.touch()
+    return fn(job)
+
+
 @dataclass
 class LocalExecutor:
     """Runs jobs in `workers` fresh processes on this machine (spawned: simulators and render
-    contexts do not survive a fork). A dead worker breaks the whole process pool, so every job
-    that was in flight is charged an attempt and resubmitted to a new pool."""
+    contexts do not survive a fork). A dead worker breaks the whole process pool: the jobs that
+    had started are charged an attempt, and all unfinished ones go to a new pool."""
 
     workers: int = 1
     max_retries: int = 2
@@ -81,29 +88,33 @@ class LocalExecutor:
         queue = list(enumerate(jobs))
         attempts = {i: 0 for i, _ in queue}
         context = multiprocessing.get_context("spawn")
-        while queue:
-            workers = min(self.workers, len(queue))
-            with ProcessPoolExecutor(
-                workers, mp_context=context, initializer=_worker_init, initargs=(_threads_per_worker(workers),)
-            ) as pool:
-                pending: dict[Future, tuple[int, Any]] = {pool.submit(fn, job): (i, job) for i, job in queue}
-                queue = []
-                while pending:
-                    done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                    if poll is not None:
-                        poll()
-                    for future in done:
-                        i, job = pending.pop(future)
-                        try:
-                            result = future.result()
-                        except BrokenProcessPool as err:
-                            attempts[i] += 1
-                            if attempts[i] <= self.max_retries:
-                                queue.append((i, job))
-                                continue
-                            result = ShardFailure(f"worker process died: {err}", attempts[i])
-                        yield job, result
-            queue.sort(key=lambda item: item[0])
+        with tempfile.TemporaryDirectory(prefix="dvla-jobs-") as marks:
+            started = lambda i: Path(marks) / f"{i}.started"  # noqa: E731
+            while queue:
+                workers = min(self.workers, len(queue))
+                with ProcessPoolExecutor(
+                    workers, mp_context=context, initializer=_worker_init, initargs=(_threads_per_worker(workers),)
+                ) as pool:
+                    pending = {pool.submit(_call_marked, fn, started(i), job): (i, job) for i, job in queue}
+                    queue = []
+                    while pending:
+                        done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                        if poll is not None:
+                            poll()
+                        for future in done:
+                            i, job = pending.pop(future)
+                            try:
+                                result = future.result()
+                            except BrokenProcessPool as err:
+                                if started(i).exists():
+                                    started(i).unlink()
+                                    attempts[i] += 1
+                                if attempts[i] <= self.max_retries:
+                                    queue.append((i, job))
+                                    continue
+                                result = ShardFailure(f"worker process died: {err}", attempts[i])
+                            yield job, result
+                queue.sort(key=lambda item: item[0])
         if poll is not None:
             poll()
 

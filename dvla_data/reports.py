@@ -22,6 +22,23 @@ def validate_report(report: Any, schema: str) -> None:
     jsonschema.validate(report, load_schema(schema))
 
 
+def schema_errors(payload: Any, schema: str) -> list[str]:
+    """Every way `payload` breaks `schema`, each prefixed by the offending key's path
+    (e.g. `stages[2].subgoals.chunk`)."""
+    validator = jsonschema.Draft202012Validator(load_schema(schema))
+    messages = []
+    for error in sorted(validator.iter_errors(payload), key=lambda e: list(map(str, e.absolute_path))):
+        messages.append(f"{json_path(error.absolute_path)}: {error.message}")
+    return messages
+
+
+def json_path(parts) -> str:
+    path = ""
+    for part in parts:
+        path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else str(part))
+    return path or "(top level)"
+
+
 def regenerate_table(report: dict[str, Any]):
     from rich.table import Table
 
@@ -50,4 +67,31 @@ def fidelity_table(report: dict[str, Any]):
             demo["status"],
             *(f"{fid[k]:.4f}" if k in fid else "-" for k in ("max_object_pos_error_m", "final_object_pos_error_m", "max_robot_joint_error_rad")),
         )
+    return table
+
+
+def stage_summary(kind: str, report: dict[str, Any]) -> str:
+    """One line with a stage report's headline numbers (for the pipeline summary)."""
+    totals = report.get("totals", {})
+    if kind in ("regenerate", "ingest"):
+        return ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in totals.items())
+    if kind == "annotate":
+        return ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in totals.items() if not isinstance(v, dict))
+    if kind == "fit-fast":
+        tokens = report.get("tokens_per_chunk", {})
+        return (f"compression {report.get('compression_ratio', 0):.2f}x, {tokens.get('mean', 0):.1f} tokens/chunk (max {tokens.get('max', 0)}), "
+                f"decode failures {report.get('decode_failures')}")
+    if kind == "subgoals":
+        return ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in report.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool))
+    return ""
+
+
+def pipeline_table(outcome):
+    from rich.table import Table
+
+    table = Table(title=f"pipeline {outcome.pipeline.name}")
+    for column in ("stage", "status", "seconds", "summary", "output"):
+        table.add_column(column, overflow="fold")
+    for stage in outcome.stages:
+        table.add_row(stage.id, stage.status, f"{stage.seconds:.1f}", stage_summary(stage.kind, stage.report), stage.out or "-")
     return table

@@ -9,7 +9,7 @@ import typer
 
 from dvla_data.cli._console import console, say
 
-DEMO_OUT = Path("outputs/demo/robosuite_lift")
+DEMO_OUT = Path("outputs/demo")
 
 
 def _run_regenerate(config) -> int:
@@ -74,23 +74,27 @@ def regenerate(
 
 
 def demo(
-    out: Annotated[Path, typer.Option("--out", help="Where to write the demo dataset (replaced if present).")] = DEMO_OUT,
+    out: Annotated[Path, typer.Option("--out", help="Output folder of the demo pipeline (re-runs skip unchanged stages).")] = DEMO_OUT,
     workers: Annotated[int, typer.Option(help="Parallel replay processes.")] = 2,
 ) -> None:
-    """Regenerate the robosuite Lift human demos shipped inside robosuite into a LeRobot dataset."""
+    """The whole recipe on robosuite's Lift human demos (shipped inside robosuite), offline:
+    regenerate -> subgoals -> annotate (heuristic) -> fit-fast (pipelines/robosuite_lift.yaml)."""
     from dvla_data import lerobot_io
+    from dvla_data.cli.run import run_pipeline
+    from dvla_data.pipeline import DEMO_PIPELINE, load_pipeline
     from dvla_data.sources.demo_files import robosuite_lift_demo_file
-    from dvla_data.stages.regenerate import RegenerateConfig
 
-    raw = robosuite_lift_demo_file()
-    say("demo input:", "bold", f"{raw} (robosuite's Lift human demonstrations)")
-    code = _run_regenerate(RegenerateConfig(raw=raw, out=out, workers=workers, overwrite=True))
+    say("demo input:", "bold", f"{robosuite_lift_demo_file()} (robosuite's Lift human demonstrations)")
+    say("pipeline:  ", "bold", str(DEMO_PIPELINE))
+    code = run_pipeline(DEMO_PIPELINE, out=out, workers=workers)
     if code == 0:
-        dataset = lerobot_io.load_dataset(out.absolute())
+        pipeline = load_pipeline(DEMO_PIPELINE, out=out)
+        last_dataset = out / [s for s in pipeline.stages if s.kind != "fit-fast"][-1].id
+        dataset = lerobot_io.load_dataset(last_dataset.absolute())
         say(
-            "loaded with lerobot:",
+            "final dataset, loaded with lerobot:",
             "green",
-            f"{dataset.num_episodes} episodes, {dataset.num_frames} frames at {dataset.fps} fps; features: {', '.join(dataset.features)}",
+            f"{last_dataset} ({dataset.num_episodes} episodes, {dataset.num_frames} frames at {dataset.fps} fps; features: {', '.join(dataset.features)})",
         )
     raise typer.Exit(code)
 

@@ -1,0 +1,1 @@
+"""Action tokenizers: turn action chunks into the discrete tokens a policy predicts."""
