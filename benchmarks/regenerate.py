@@ -1,8 +1,8 @@
 """Benchmark `regenerate` against OpenVLA's way of doing it, measured in the same run.
 
 Baseline: one process, every step rendered (OpenVLA's regenerate_libero_dataset.py).
-Stage:    physics-only replay first, then only successful demos rendered, only kept steps,
-          `--workers` processes.
+Stage:    a physics-only replay that captures the state behind each kept observation, then
+          only successful demos' kept steps rendered from those states, `--workers` processes.
 Also: the stage's rendered frames per second against a render-only measurement of the same
 number of frames (the floor no replay strategy can beat).
 

@@ -5,6 +5,7 @@ put them back in job order themselves, so output never depends on the executor, 
 count or retries. A job whose worker dies is retried (bounded); one that keeps failing comes
 back as a `ShardFailure` for the stage to report, never as a partial result.
 
+- `SerialExecutor`: one job after another in this process.
 - `LocalExecutor`: spawned processes on this machine.
 - `RayExecutor`: Ray tasks on a local or remote Ray cluster (`pip install dvla-data[ray]`).
   Shards write into the stage's staging folder, so on a multi-node cluster that folder must
@@ -52,6 +53,23 @@ def _worker_init(threads: int) -> None:
 
 def _threads_per_worker(workers: int) -> int:
     return max(1, (os.cpu_count() or 1) // workers)
+
+
+class SerialExecutor:
+    """Runs the jobs one after another in this process: for one worker, starting a process
+    would only add its start-up and imports."""
+
+    @contextlib.contextmanager
+    def progress_queue(self) -> Iterator[Any]:
+        import queue
+
+        yield queue.SimpleQueue()
+
+    def run(self, fn: Callable[[Any], Any], jobs: Iterable[Any], poll: Callable[[], None] | None = None) -> Iterator[tuple[Any, Any]]:
+        for job in jobs:
+            yield job, fn(job)
+            if poll is not None:
+                poll()
 
 
 def _call_marked(fn: Callable[[Any], Any], started: Path, job: Any) -> Any:

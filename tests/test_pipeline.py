@@ -86,8 +86,7 @@ def test_rerun_skips_unchanged_stages_and_redoes_downstream_of_a_change(tmp_path
     _write_pipeline(config, raw, 2.0)  # annotate settings changed
     changed = PipelineRunner(load_pipeline(config)).run()
     assert changed.ok and changed.skipped == ["regenerate", "subgoals"] and changed.ran == ["annotate", "fit-fast"]
-    segments = {r["segment_seconds"] for r in [lerobot_io.read_meta_json(tmp_path / "out" / "02-annotate", "annotate_report")]}
-    assert segments == {2.0}
+    assert lerobot_io.read_meta_json(tmp_path / "out" / "02-annotate", "annotate_report")["settings"]["segment_seconds"] == 2.0
 
     forced = PipelineRunner(load_pipeline(config)).run(start_from="subgoals")
     assert forced.ran == ["subgoals", "annotate", "fit-fast"] and forced.skipped == ["regenerate"]
