@@ -14,18 +14,19 @@ def run(*args):
 def test_dvla_data_help_lists_commands():
     result = run("cli", "--help")
     assert result.returncode == 0
-    for command in ("regenerate", "demo"):
+    for command in ("regenerate", "demo", "subgoals", "annotate", "fit-fast", "ingest", "run"):
         assert command in result.stdout
     regenerate = run("cli", "regenerate", "--help")
     for flag in ("--out", "--noop-filter", "--libero-assets", "--workers", "--resume", "--overwrite", "--resolution", "--settle-steps", "--rest-velocity"):
         assert flag in regenerate.stdout
 
 
-def test_dvla_says_not_yet():
+def test_dvla_lists_the_trainer_commands():
     help_text = run("train.cli", "--help").stdout
-    assert "not yet" in help_text
+    for command in ("fit-image-tokenizer", "train", "eval"):
+        assert command in help_text
     result = run("train.cli", "train")
-    assert result.returncode == 3 and "not yet implemented" in result.stderr
+    assert result.returncode == 2  # missing arguments: a usage error
 
 
 def test_missing_input_is_a_clear_error(tmp_path):

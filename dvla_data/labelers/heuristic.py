@@ -7,9 +7,9 @@ Every frame gets a phase of a grasp cycle, found from the gripper and the end ef
 - move: carrying, until the end effector stops over the target before the release;
 - place: stopping, opening, and the half second after (then the next cycle's reach).
 
-The gripper comes from the action (a dimension named "gripper", or a last dimension in the
-robosuite/LIBERO convention: > 0 close, < 0 open), else from gripper joint positions in the
-state (closing = the fingers' opening shrinks). Height and speed come from end-effector
+The gripper comes from the action when it is a signed command (a dimension named "gripper",
+or else the last one, in the robosuite/LIBERO convention: > 0 close, < 0 open), else from
+gripper positions or widths in the state (closing = the fingers' opening shrinks). Height and speed come from end-effector
 positions in the state (names like `eef_pos_z`, in metres); without them fixed times stand in
 (1 s before and after a grasp, 0.5 s before a release). A segment is labeled with the phase
 covering most of its frames (ties go to the later phase), phrased with the instruction's
@@ -111,8 +111,10 @@ def gripper_closed(signals: EpisodeSignals) -> np.ndarray | None:
         names = _names(signals, "action")
         dims = [i for i, n in enumerate(names) if "gripper" in n]
         column = action[:, dims[0]] if dims else action[:, -1]
+        # Only a signed open/close command counts (robosuite/LIBERO: -1 open, +1 close); a
+        # width or position target (e.g. ingest's `next.gripper_width`) is read from the state.
         binary = np.all(np.abs(np.abs(column) - 1.0) < 0.5)
-        if dims or binary or (column.min() < 0 < column.max()):
+        if binary or (column.min() < 0 < column.max()):
             return column > 0
     state = signals.columns.get("observation.state")
     names = _names(signals, "observation.state")
