@@ -82,7 +82,8 @@ def stage_summary(kind: str, report: dict[str, Any]) -> str:
         return (f"compression {report.get('compression_ratio', 0):.2f}x, {tokens.get('mean', 0):.1f} tokens/chunk (max {tokens.get('max', 0)}), "
                 f"decode failures {report.get('decode_failures')}")
     if kind == "subgoals":
-        return ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in report.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool))
+        keys = ("chunk", "seed", "camera", "frames", "clamped_frames")
+        return ", ".join(f"{k.replace('_', ' ')} {report[k]}" for k in keys if k in report)
     return ""
 
 
