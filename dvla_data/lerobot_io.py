@@ -36,6 +36,8 @@ def _quiet_lerobot() -> None:
     import av.logging
 
     av.logging.set_level(av.logging.ERROR)
+    # lerobot hands logging back to FFmpeg's own callback while merging; quiet that one too.
+    av.logging.set_libav_level(av.logging.ERROR)
 
 
 def repo_id_for(root: Path) -> str:
