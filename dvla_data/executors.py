@@ -59,12 +59,6 @@ class SerialExecutor:
     """Runs the jobs one after another in this process: for one worker, starting a process
     would only add its start-up and imports."""
 
-    @contextlib.contextmanager
-    def progress_queue(self) -> Iterator[Any]:
-        import queue
-
-        yield queue.SimpleQueue()
-
     def run(self, fn: Callable[[Any], Any], jobs: Iterable[Any], poll: Callable[[], None] | None = None) -> Iterator[tuple[Any, Any]]:
         for job in jobs:
             yield job, fn(job)

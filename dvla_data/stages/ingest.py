@@ -11,8 +11,6 @@ workers."""
 
 from __future__ import annotations
 
-import contextlib
-
 import json
 import os
 import shutil
@@ -30,6 +28,7 @@ import yaml
 
 from dvla_data import lerobot_io
 from dvla_data.executors import LocalExecutor, SerialExecutor, ShardFailure
+from dvla_data.progress import ShardProgress
 from dvla_data.reports import validate_report
 from dvla_data.sources.bags import BagInputError, Recording, find_recordings, open_recording
 from dvla_data.sources.ros_messages import (
@@ -721,7 +720,8 @@ class IngestStage:
         jobs = [RecordingJob(index=i, path=p, config=config, staging=output.staging) for i, p in enumerate(paths)]
         records = self._resumed_records(jobs)
         todo = [job for job in jobs if job.index not in records]
-        with _ProgressRelay(progress, jobs, len(records), executor) as relay:
+        names = {job.index: job.path.name for job in jobs}
+        with ShardProgress(progress, names, len(records), executor, overall="recordings") as relay:
             todo = [replace(job, progress=relay.queue) for job in todo]
             for job, record in executor.run(process_recording, todo, poll=relay.drain):
                 if isinstance(record, ShardFailure):
@@ -839,63 +839,3 @@ def build_report(config: IngestConfig, records: list[dict[str, Any]], errors: li
     validate_report(report, "ingest_report")
     return report
 
-
-class _ProgressRelay:
-    """Carries per-recording progress to the driver's progress bars: through a queue from worker
-    processes, or straight from jobs running in this process."""
-
-    def __init__(self, progress: Any, jobs: list[RecordingJob], done: int, executor: Any):
-        self.progress = progress
-        self.names = {job.index: job.path.name for job in jobs}
-        self.total, self.done = len(jobs), done
-        self.executor = executor
-        self.in_process = isinstance(executor, SerialExecutor)
-        self.queue = None
-        self._stack = contextlib.ExitStack()
-
-    def __enter__(self) -> "_ProgressRelay":
-        if self.progress is not None:
-            self.overall = self.progress.add_task("recordings", total=self.total, completed=self.done)
-            self.bars: dict[int, Any] = {}
-            if self.in_process:
-                self.queue = _Direct(self.show)
-            else:
-                self.queue = self._stack.enter_context(self.executor.progress_queue())
-        return self
-
-    def drain(self) -> None:
-        if self.queue is None or self.in_process:
-            return
-        while not self.queue.empty():
-            self.show(self.queue.get())
-
-    def show(self, message: tuple) -> None:
-        if self.progress is None:
-            return
-        index, kind, *rest = message
-        if kind == "start":
-            phase, total = rest
-            if index in self.bars:
-                self.progress.remove_task(self.bars[index])
-            self.bars[index] = self.progress.add_task(f"{self.names[index]} {phase}", total=total or None)
-        elif kind == "advance" and index in self.bars:
-            self.progress.advance(self.bars[index], rest[0])
-        elif kind == "done":
-            if index in self.bars:
-                self.progress.remove_task(self.bars.pop(index))
-            self.progress.advance(self.overall, 1)
-
-    def __exit__(self, *exc: Any) -> None:
-        if self.queue is not None and not self.in_process:
-            self.drain()
-        self._stack.close()
-
-
-@dataclass
-class _Direct:
-    """A queue's `put` that shows the message at once (jobs running in this process)."""
-
-    show: Callable[[tuple], None]
-
-    def put(self, message: tuple) -> None:
-        self.show(message)

@@ -10,7 +10,6 @@ resumes demo by demo; at the end the episodes are merged in input order and publ
 
 from __future__ import annotations
 
-import contextlib
 import json
 import shutil
 import time
@@ -22,6 +21,7 @@ import numpy as np
 
 from dvla_data import lerobot_io
 from dvla_data.executors import LocalExecutor, ShardFailure
+from dvla_data.progress import ShardProgress
 from dvla_data.reports import validate_report
 from dvla_data.sources.demo_files import LIBERO, DemoFile, DemoInputError, find_demo_files, load_demo, open_demo_file
 from dvla_data.stages.noop_filter import AT_REST, OPENVLA, NoopFilter
@@ -218,13 +218,14 @@ class RegenerateStage:
         ]
         records = self._resumed_records(jobs)
         todo = [job for job in jobs if job.index not in records]
-        with _ProgressRelay(progress, len(jobs), len(records), executor) as relay:
+        names = {job.index: f"demo {job.index}" for job in jobs}
+        with ShardProgress(progress, names, len(records), executor, overall="demos") as relay:
             todo = [replace(job, progress=relay.queue) for job in todo]
             for job, record in executor.run(process_demo, todo, poll=relay.drain):
                 if isinstance(record, ShardFailure):
                     # The worker died on every attempt: whatever it left in staging is ignored.
                     record = {**_job_record(job), "status": ERROR, "error": record.error, "attempts": record.attempts, "seconds": 0.0}
-                    relay.finished(job.index)
+                    relay.show((job.index, "done"))
                 records[record["index"]] = record
         ordered = [records[job.index] for job in jobs]
         errors = file_errors + [_error_entry(r) for r in ordered if r["status"] == ERROR]
@@ -338,47 +339,3 @@ def build_report(config, files, records, errors, seconds) -> dict[str, Any]:
     validate_report(report, "regenerate_report")
     return report
 
-
-class _ProgressRelay:
-    """Carries workers' per-demo progress (through the executor's queue) to the driver's bars."""
-
-    def __init__(self, progress, total: int, done: int, executor):
-        self.progress = progress
-        self.total, self.done = total, done
-        self.executor = executor
-        self.queue = None
-        self._stack = contextlib.ExitStack()
-
-    def __enter__(self) -> "_ProgressRelay":
-        if self.progress is not None:
-            self.queue = self._stack.enter_context(self.executor.progress_queue())
-            self.overall = self.progress.add_task("demos", total=self.total, completed=self.done)
-            self.bars: dict[int, Any] = {}
-        return self
-
-    def drain(self) -> None:
-        if self.queue is None:
-            return
-        while not self.queue.empty():
-            index, kind, *rest = self.queue.get()
-            if kind == "start":
-                phase, steps = rest
-                if index in self.bars:
-                    self.progress.remove_task(self.bars[index])
-                self.bars[index] = self.progress.add_task(f"demo {index} {phase}", total=steps)
-            elif kind == "advance" and index in self.bars:
-                self.progress.advance(self.bars[index], rest[0])
-            elif kind == "done":
-                self.finished(index)
-
-    def finished(self, index: int) -> None:
-        if self.queue is None:
-            return
-        if index in self.bars:
-            self.progress.remove_task(self.bars.pop(index))
-        self.progress.advance(self.overall, 1)
-
-    def __exit__(self, *exc) -> None:
-        if self.queue is not None:
-            self.drain()
-        self._stack.close()
