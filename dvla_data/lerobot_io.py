@@ -208,6 +208,14 @@ def is_dataset(root: Path) -> bool:
     return (Path(root) / "meta" / "info.json").is_file()
 
 
+def require_dataset(root: Path) -> Path:
+    """`root` as an absolute path; FileNotFoundError naming it if it is not a dataset."""
+    root = Path(root).absolute()
+    if not is_dataset(root):
+        raise FileNotFoundError(f"{root}: not a LeRobot dataset (no meta/info.json)")
+    return root
+
+
 def write_meta_json(root: Path, name: str, payload: Any) -> Path:
     """Write `meta/dvla/<name>.json` atomically."""
     path = Path(root) / DVLA_META_DIR / f"{name}.json"

@@ -176,9 +176,7 @@ class AnnotateStage:
         config = self.config
         config.check()
         started = time.perf_counter()
-        root = Path(config.dataset).absolute()
-        if not lerobot_io.is_dataset(root):
-            raise FileNotFoundError(f"{root}: not a LeRobot dataset (no meta/info.json)")
+        root = lerobot_io.require_dataset(config.dataset)
         out = Path(config.out).absolute() if config.out is not None else root
         if out != root and out.exists() and not config.overwrite:
             raise lerobot_io.OutputExistsError(f"{out} already exists: choose another --out or update the dataset in place")

@@ -93,9 +93,7 @@ class SubgoalStage:
 
     def run(self) -> SubgoalOutcome:
         config = self.config
-        root = Path(config.dataset).absolute()
-        if not lerobot_io.is_dataset(root):
-            raise FileNotFoundError(f"{root}: not a LeRobot dataset (no meta/info.json)")
+        root = lerobot_io.require_dataset(config.dataset)
         if config.seed < 0:
             raise ValueError(f"the seed must be a non-negative integer, got {config.seed}")
         low, high = offset_range(config.chunk)

@@ -210,10 +210,8 @@ class FitImageTokenizerStage:
 
     def run(self) -> FitImageTokenizerOutcome:
         config = self.config
-        root = Path(config.dataset).absolute()
+        root = lerobot_io.require_dataset(config.dataset)
         out = Path(config.out).absolute()
-        if not lerobot_io.is_dataset(root):
-            raise FileNotFoundError(f"{root}: not a LeRobot dataset (no meta/info.json)")
         if out.exists() and not config.overwrite:
             raise lerobot_io.OutputExistsError(f"{out} already exists: pass --overwrite to replace it")
         if config.image_size % config.patch_size:

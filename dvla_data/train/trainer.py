@@ -112,9 +112,7 @@ class TrainStage:
         from dvla_data.tokenizers.fast import FastActionTokenizer
 
         data = run_config.data
-        root = Path(config.dataset).absolute()
-        if not lerobot_io.is_dataset(root):
-            raise FileNotFoundError(f"{root}: not a LeRobot dataset (no meta/info.json)")
+        root = lerobot_io.require_dataset(config.dataset)
         fast = FastActionTokenizer.load(config.fast)
         image = load_image_tokenizer(config.image_tokenizer)
         reader = FrameReader(root)
