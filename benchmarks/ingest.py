@@ -3,10 +3,11 @@
 Input:    a 60-second Franka recording written with the real bag writers (tests/bag_writers.py):
           ZED left raw bgra8 and ZED right JPEG at 30 Hz, RealSense wrist rgb8 at 15 Hz,
           joint states at 100 Hz, gripper at 10 Hz; pipelines/franka_ingest.yaml (15 fps, 256x256).
-Baseline: `lerobot_io.write_dataset` on the very frames the ingest wrote (decoded, synced,
-          resized arrays already in memory): the floor no ingest can beat.
-Ingest:   the per-recording work (read, synchronise, decode, resize, write), and the whole
-          stage (also finding the files, merging the episode, publishing), one worker.
+Baseline: `lerobot_io.write_dataset` on the very frames the ingest writes (decoded, synced,
+          resized images already in memory): the floor no ingest can beat.
+Ingest:   the per-recording work (read and synchronise, then decode and resize while the
+          writer encodes), and the whole stage (also finding the files, merging the episode,
+          publishing), one worker.
 Runs alternate and the best of each counts; CPU seconds (all threads) are printed beside the
 wall-clock seconds, as a shared machine can slow either side.
 Target:   ingest throughput >= 0.8 x the writer's (reading and syncing are not the bottleneck).
@@ -68,7 +69,7 @@ def write_recording(folder: Path, seconds: float, container: str, zed: tuple[int
 def main() -> None:
     from dvla_data import lerobot_io
     from dvla_data.sources.bags import open_recording
-    from dvla_data.stages.ingest import IngestConfig, IngestStage, RecordingIngest, dataset_spec
+    from dvla_data.stages.ingest import SOURCE_TIME, IngestConfig, IngestStage, RecordingIngest, dataset_spec
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=60.0)
@@ -88,23 +89,28 @@ def main() -> None:
         print(f"input: {args.seconds:.0f} s {args.container} recording, {megabytes:.0f} MB (written in {time.perf_counter() - started:.0f} s)")
 
         config = IngestConfig.from_mapping(mapping, paths=[bag], out=tmp / "stage")
-        # Alternated, the best of each kept (the machine may be shared): the per-recording work in
-        # this process, the writer alone on the arrays it made, the whole stage (in a process that
-        # has imported lerobot already, like the writer's runs).
+        # Alternated, the best of each kept (the machine may be shared): reading, syncing and
+        # decoding everything into memory, the writer alone on those frames, the per-recording
+        # work (images decoded while the writer encodes), the whole stage (in a process that has
+        # imported lerobot already, like the writer's runs).
         runs: dict[str, list[tuple[float, float]]] = {"sync": [], "recording": [], "writer": [], "stage": []}
         for repeat in range(args.repeats):
             clock = Clock()
-            with open_recording(bag) as recording:
-                result = RecordingIngest(config, recording).run()
+            with open_recording(bag) as recording, RecordingIngest(config, recording) as ingest:
+                result = ingest.run()
+                episodes = [({k: v if isinstance(v, np.ndarray) else list(v) for k, v in e.frames.items()}, e.task) for e in result.episodes]
             runs["sync"].append(clock.read())
             spec = dataset_spec(config, result.action_names)
-            lerobot_io.write_dataset(tmp / f"recording{repeat}", spec, ((e.frames, e.task) for e in result.episodes))
-            runs["recording"].append(clock.read())
+            frames = sum(len(e.frames[SOURCE_TIME]) for e in result.episodes)
             clock = Clock()
-            lerobot_io.write_dataset(tmp / f"writer_only{repeat}", spec, ((e.frames, e.task) for e in result.episodes))
+            lerobot_io.write_dataset(tmp / f"writer_only{repeat}", spec, iter(episodes))
             runs["writer"].append(clock.read())
-            frames = sum(len(e.frames["source_time_ns"]) for e in result.episodes)
-            del result
+            del episodes, result
+            clock = Clock()
+            with open_recording(bag) as recording, RecordingIngest(config, recording) as ingest:
+                result = ingest.run()
+                lerobot_io.write_dataset(tmp / f"recording{repeat}", spec, ((e.frames, e.task) for e in result.episodes))
+            runs["recording"].append(clock.read())
             clock = Clock()
             outcome = IngestStage(IngestConfig.from_mapping(mapping, paths=[bag], out=tmp / f"stage{repeat}")).run()
             runs["stage"].append(clock.read())

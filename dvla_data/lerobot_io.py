@@ -65,8 +65,10 @@ class DatasetSpec:
     features: dict[str, dict[str, Any]]
     robot_type: str | None = None
 
-    def check_episode(self, frames: Mapping[str, np.ndarray]) -> int:
-        """Validate an episode's arrays against the features; returns its length."""
+    def check_episode(self, frames: Mapping[str, Any]) -> int:
+        """Check an episode has every feature, all of one length; returns the length. Values
+        are arrays, or any sequences of per-frame values (read once, in order: they may be
+        streamed); each frame's shape is checked as it is written."""
         missing = set(self.features) - set(frames)
         if missing:
             raise ValueError(f"episode is missing features {sorted(missing)}")
@@ -77,14 +79,15 @@ class DatasetSpec:
         if length == 0:
             raise ValueError("episode has no frames")
         for key, feature in self.features.items():
-            shape = tuple(np.asarray(frames[key]).shape[1:])
-            if shape != tuple(feature["shape"]):
-                raise ValueError(f"feature {key!r} has per-frame shape {shape}, expected {tuple(feature['shape'])}")
+            values = frames[key]
+            if isinstance(values, np.ndarray) and tuple(values.shape[1:]) != tuple(feature["shape"]):
+                raise ValueError(f"feature {key!r} has per-frame shape {tuple(values.shape[1:])}, expected {tuple(feature['shape'])}")
         return length
 
 
-def write_dataset(root: Path, spec: DatasetSpec, episodes: Iterator[tuple[Mapping[str, np.ndarray], str]]) -> int:
-    """Write episodes (arrays of frames, task string) into a new dataset at `root`.
+def write_dataset(root: Path, spec: DatasetSpec, episodes: Iterator[tuple[Mapping[str, Any], str]]) -> int:
+    """Write episodes (arrays of frames, task string; see `DatasetSpec.check_episode`) into a
+    new dataset at `root`.
 
     `finalize` runs whatever happens, so a failure part way leaves readable parquet files
     (callers still discard the folder: only whole datasets are published). Returns the episode count.
@@ -111,7 +114,7 @@ def write_dataset(root: Path, spec: DatasetSpec, episodes: Iterator[tuple[Mappin
         for frames, task in episodes:
             length = spec.check_episode(frames)
             for i in range(length):
-                frame = {key: _frame_value(frames[key][i], spec.features[key]) for key in spec.features}
+                frame = {key: _frame_value(frames[key][i], key, i, spec.features[key]) for key in spec.features}
                 frame["task"] = task
                 dataset.add_frame(frame)
             dataset.save_episode()
@@ -139,9 +142,12 @@ def check_video_frames(root: Path) -> None:
             raise RuntimeError(f"{root}: videos of {key} hold {frames} frames, the dataset has {info['total_frames']}")
 
 
-def _frame_value(value: Any, feature: Mapping[str, Any]) -> Any:
+def _frame_value(value: Any, key: str, index: int, feature: Mapping[str, Any]) -> Any:
     if feature["dtype"] in ("video", "image"):
-        return np.ascontiguousarray(value, dtype=np.uint8)
+        image = np.ascontiguousarray(value, dtype=np.uint8)
+        if image.shape != tuple(feature["shape"]):
+            raise ValueError(f"feature {key!r} frame {index} has shape {image.shape}, expected {tuple(feature['shape'])}")
+        return image
     return np.asarray(value, dtype=feature["dtype"]).reshape(feature["shape"])
 
 

@@ -440,8 +440,8 @@ def test_subgoals_and_annotate_run_on_an_ingested_dataset(ingested, tmp_path):
 
 
 def test_header_stamps_out_of_order_still_take_the_latest_sample(tmp_path):
-    """Wrist messages logged in another order than their stamps: the images the read could not
-    foresee are fetched in a second pass, and the result is still exactly as-of."""
+    """Wrist messages logged in another order than their stamps: the first pass decides the
+    messages every frame takes before any image is read, so the result is still exactly as-of."""
     import dataclasses
 
     recording = bw.synthetic_recording(bw.franka_streams(drop=None), 3.0, seed=3)
@@ -458,3 +458,37 @@ def test_header_stamps_out_of_order_still_take_the_latest_sample(tmp_path):
     times = lerobot_io.read_columns(outcome.out, ["source_time_ns"])["source_time_ns"].ravel()
     assert times.tolist() == [f["time"] for f in kept]
     assert [bw.read_code(image) for image in decoded_videos(outcome.out)["observation.images.wrist_image"]] == chosen
+
+
+@pytest.mark.parametrize("wrist_logged_late_s", [0.0, 4.0])
+def test_images_stream_through_a_bounded_window(tmp_path, wrist_logged_late_s):
+    """The writer gets each camera's images in frame order while decoding runs at most a window
+    ahead, so memory does not grow with the recording; a camera logged seconds late (header
+    time) makes the window stretch rather than wait forever."""
+    import dataclasses
+
+    from dvla_data.stages.ingest import SOURCE_TIME, RecordingIngest
+    from dvla_data.stages.ingest_images import AHEAD_FRAMES
+
+    recording = bw.synthetic_recording(bw.franka_streams(drop=None), 16.0, seed=5)
+    late = int(wrist_logged_late_s * 1e9)
+    recording.records = sorted(
+        (dataclasses.replace(r, log_ns=r.log_ns + late) if r.topic == CAMERAS["observation.images.wrist_image"] else r for r in recording.records),
+        key=lambda r: (r.log_ns, r.topic),
+    )
+    path = bw.write_mcap_ros2(recording, tmp_path / "late.mcap")
+    kept = [f for f in expected_frames(recording, fps=15) if f["kept"]]
+    assert len(kept) > 5 * AHEAD_FRAMES
+    with open_recording(path) as opened, RecordingIngest(config([path], tmp_path / "out"), opened) as ingest:
+        (episode,) = ingest.run().episodes
+        stream = episode.frames[next(iter(CAMERAS))].stream
+        assert episode.frames[SOURCE_TIME].ravel().tolist() == [f["time"] for f in kept]
+        held = []
+        for i in range(len(kept)):
+            for feature in CAMERAS:
+                assert bw.read_code(episode.frames[feature][i]) == kept[i]["chosen"][feature][1] % (1 << bw.BITS), (feature, i)
+            held.append(sum(slot is not None for slots in stream.slots.values() for slot in slots))
+        with pytest.raises(RuntimeError, match="read once"):
+            episode.frames[next(iter(CAMERAS))][0]
+    lag_frames = int(wrist_logged_late_s * 15) * 2  # the 30 Hz cameras run ahead while the wrist is late
+    assert max(held) <= len(CAMERAS) * (AHEAD_FRAMES + 2) + 2 * lag_frames, max(held)

@@ -15,9 +15,8 @@ import json
 import os
 import shutil
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable, Mapping
-from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -31,6 +30,7 @@ from dvla_data.executors import LocalExecutor, SerialExecutor, ShardFailure
 from dvla_data.progress import ShardProgress
 from dvla_data.reports import validate_report
 from dvla_data.sources.bags import BagInputError, Recording, find_recordings, open_recording
+from dvla_data.stages.ingest_images import StreamedImages
 from dvla_data.sources.ros_messages import (
     CAMERA_TYPES,
     JOINT_STATE,
@@ -233,7 +233,7 @@ class _Role:
 
 @dataclass
 class EpisodeFrames:
-    frames: dict[str, np.ndarray]
+    frames: dict[str, Any]  # arrays; cameras' are `EpisodeImages` (read once, in order)
     task: str
     start_ns: int
     end_ns: int
@@ -247,7 +247,8 @@ class RecordingResult:
 
 
 class RecordingIngest:
-    """Reads, synchronises and decodes one recording into episode arrays (no writing)."""
+    """Reads and synchronises one recording into episodes (no writing); their camera images
+    are decoded while the writer reads them."""
 
     def __init__(self, config: IngestConfig, recording: Recording, progress: Callable[..., None] | None = None):
         self.config = config
@@ -255,6 +256,7 @@ class RecordingIngest:
         self.path = recording.path
         self.progress = progress or (lambda *message: None)
         self._action_names: list[str] | None = None  # from the first action message
+        self._images: StreamedImages | None = None
 
     def error(self, message: str, topic: str | None = None, field: str | None = None) -> BagInputError:
         return BagInputError(self.path, message, topic=topic, field=field)
@@ -334,16 +336,25 @@ class RecordingIngest:
 
     # passes --------------------------------------------------------------------------------
     def run(self) -> RecordingResult:
-        config = self.config
+        """Episodes whose camera features stream their images from a second pass over the
+        recording as they are read (once, in order), until `close`."""
         roles = self.roles()
         task = self.task()  # before the work: a missing task is known from the start
-        threads = decode_threads()
-        with ThreadPoolExecutor(threads) as pool:
-            cameras = [_CameraImages(r, self._decoder(r), pool, threads) for r in roles if r.name in config.cameras]
-            counts = self._read_streams(roles, cameras)
-            return self._synchronise(roles, cameras, counts, task)
+        counts = self._read_streams(roles)
+        return self._synchronise(roles, counts, task)
 
-    def _synchronise(self, roles: list[_Role], cameras: list["_CameraImages"], counts: Counter, task: str) -> RecordingResult:
+    def close(self) -> None:
+        if self._images is not None:
+            self._images.close()
+            self._images = None
+
+    def __enter__(self) -> "RecordingIngest":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def _synchronise(self, roles: list[_Role], counts: Counter, task: str) -> RecordingResult:
         config = self.config
         by_name = {r.name: r for r in roles}
         synced = [r for r in roles if r.name != SPLIT]
@@ -375,11 +386,17 @@ class RecordingIngest:
             frames[ACTION_FEATURE] = vectors[ACTION][selections[ACTION].index[kept]].astype(np.float32)
         action_names = self.action_names(frames[ACTION_FEATURE].shape[1])
         frames[SOURCE_TIME] = clock[kept].reshape(-1, 1)
-        frames.update(self._camera_frames(cameras, selections, kept))
+        cameras = {name: (by_name[name].topic, self._decoder(by_name[name])) for name in self.config.cameras}
+        self._images = StreamedImages(
+            self.recording, cameras, {name: selections[name].index[kept] for name in cameras}, self.error, decode_threads()
+        )
 
         segments = self._segments(clock, kept, episode_of)
         episodes = [
-            EpisodeFrames({k: v[a:b] for k, v in frames.items()}, task, int(clock[kept[a]]), int(clock[kept[b - 1]]))
+            EpisodeFrames(
+                {**{k: v[a:b] for k, v in frames.items()}, **{name: self._images.episode(name, a, b) for name in cameras}},
+                task, int(clock[kept[a]]), int(clock[kept[b - 1]]),
+            )
             for a, b in segments
         ]
         stats = {
@@ -394,15 +411,12 @@ class RecordingIngest:
         }
         return RecordingResult(episodes=episodes, action_names=action_names, stats=stats)
 
-    def _read_streams(self, roles: list[_Role], cameras: list["_CameraImages"]) -> Counter:
-        """The one pass over the recording: every stream's stamps and values; camera messages
-        some frame will take are decoded on the way (in threads, while reading goes on)."""
+    def _read_streams(self, roles: list[_Role]) -> Counter:
+        """The first pass over the recording: every stream's stamps and values (camera images
+        are decoded in the second pass, once the frames that take them are known)."""
         by_topic: dict[str, list[_Role]] = {}
         for role in roles:
             by_topic.setdefault(role.topic, []).append(role)
-        camera_of = {c.role.name: c for c in cameras}
-        synced = [r for r in roles if r.name != SPLIT]
-        waiting = len(synced)  # streams without a message yet: the clock start is unknown
         counts: Counter = Counter({topic: 0 for topic in by_topic})
         self.progress("start", "read", sum(self.recording.topics[t].count for t in by_topic))
         read = 0
@@ -411,19 +425,10 @@ class RecordingIngest:
             counts[topic] += 1
             read += 1
             for role in by_topic[topic]:
-                first = not role.stamps
                 try:
                     role.add(msg, log_ns)
                 except MessageFieldError as err:
                     raise self.error(f"message {k}: {err.message}", topic, err.field) from None
-                if first and role.name != SPLIT:
-                    waiting -= 1
-                    if waiting == 0:
-                        start = max(min(r.stamps) for r in synced)
-                        for camera in cameras:
-                            camera.clock_starts(start, self.config.fps)
-                if role.name in camera_of:
-                    camera_of[role.name].add(k, role.stamps[-1], msg)
             if read % PROGRESS_EVERY == 0:
                 self.progress("advance", PROGRESS_EVERY)
         for role in roles:
@@ -476,53 +481,6 @@ class RecordingIngest:
 
         return decode
 
-    def _camera_frames(self, cameras: list["_CameraImages"], selections: dict[str, Selection], kept: np.ndarray) -> dict[str, np.ndarray]:
-        """Each camera's image for every kept frame: decoded during the read, or, for messages
-        the read could not tell would be needed (stamps out of order), in a second pass."""
-        height, width = self.config.resolution
-        out = {}
-        missing: dict[str, dict[int, list[tuple[_CameraImages, np.ndarray]]]] = {}
-        for camera in cameras:
-            name = camera.role.name
-            out[name] = np.empty((kept.size, height, width, 3), np.uint8)
-            chosen = selections[name].index[kept]
-            unique, inverse = np.unique(chosen, return_inverse=True)
-            groups = np.split(np.argsort(inverse, kind="stable"), np.cumsum(np.bincount(inverse))[:-1])
-            for k, positions in zip(unique.tolist(), groups):
-                image = camera.image(k)
-                if image is None:
-                    missing.setdefault(camera.role.topic, {}).setdefault(k, []).append((camera, positions))
-                    continue
-                try:
-                    out[name][positions] = image.result()
-                except MessageFieldError as err:
-                    raise self.error(f"message {k}: {err.message}", camera.role.topic, err.field) from None
-                camera.release(k)  # copied into the episode arrays: hold each image once
-        if missing:
-            self._reread(missing, out)
-        return out
-
-    def _reread(self, missing: dict[str, dict[int, list]], out: dict[str, np.ndarray]) -> None:
-        remaining = sum(len(v) for v in missing.values())
-        self.progress("start", "images", remaining)
-        seen: Counter = Counter()
-        for topic, _, msg in self.recording.messages(missing):
-            k = seen[topic]
-            seen[topic] += 1
-            targets = missing[topic].pop(k, None)
-            if targets is None:
-                continue
-            for camera, positions in targets:
-                try:
-                    out[camera.role.name][positions] = camera.decode(msg)
-                except MessageFieldError as err:
-                    raise self.error(f"message {k}: {err.message}", topic, err.field) from None
-            remaining -= 1
-            self.progress("advance", 1)
-            if remaining == 0:
-                return
-        raise self.error(f"{remaining} camera messages seen on the first pass were missing on the second")
-
     def _stream_stats(self, role: _Role, stream: Stream, selection: Selection, kept: np.ndarray) -> dict[str, Any]:
         ages_ms = selection.age_ns[kept] / 1e6
         rate = role.config.rate or estimate_rate(stream.stamps)
@@ -555,73 +513,6 @@ class RecordingIngest:
 def decode_threads() -> int:
     """Image decoding threads: the cores this process may use (a worker's share under --workers)."""
     return max(1, int(os.environ.get("OMP_NUM_THREADS") or os.cpu_count() or 1))
-
-
-class _CameraImages:
-    """One camera stream's decoded images, by message index.
-
-    A frame takes the latest message at or before its time, so once message k+1 arrives (and the
-    clock start is known) it is clear whether any frame time falls in [stamp k, stamp k+1): only
-    those messages are decoded, in the thread pool, while the read goes on. Anything this cannot
-    decide (the last message, stamps out of order) is left to `image` / a second pass."""
-
-    MAX_UNDECIDED = 64  # before the clock start is known, older messages are decoded anyway
-    MAX_IN_FLIGHT_PER_THREAD = 4  # bounds the raw messages held by queued decodes
-
-    def __init__(self, role: _Role, decode: Callable[[Any], np.ndarray], pool: ThreadPoolExecutor, threads: int):
-        self.role = role
-        self.decode = decode
-        self.pool = pool
-        self.in_flight_limit = self.MAX_IN_FLIGHT_PER_THREAD * threads
-        self.futures: dict[int, Future] = {}
-        self.undecided: deque[tuple[int, int, Any]] = deque()  # (index, stamp, message)
-        self.in_flight: deque[Future] = deque()
-        self.start: int | None = None
-        self.fps = 0
-
-    def clock_starts(self, start: int, fps: int) -> None:
-        self.start, self.fps = start, fps
-        self._decide()
-
-    def add(self, index: int, stamp: int, msg: Any) -> None:
-        self.undecided.append((index, stamp, msg))
-        self._decide()
-
-    def _frame_between(self, stamp: int, next_stamp: int) -> bool:
-        """Whether a frame time t = start + j * 1e9 // fps (j >= 0) lies in [stamp, next_stamp)."""
-        offset = stamp - self.start
-        j = 0 if offset <= 0 else -(-offset * self.fps // NS)
-        return self.start + j * NS // self.fps < next_stamp
-
-    def _decide(self) -> None:
-        if self.start is None:
-            while len(self.undecided) > self.MAX_UNDECIDED:
-                index, _, msg = self.undecided.popleft()
-                self._submit(index, msg)
-            return
-        while len(self.undecided) >= 2:
-            index, stamp, msg = self.undecided.popleft()
-            if self._frame_between(stamp, self.undecided[0][1]):
-                self._submit(index, msg)
-
-    def _submit(self, index: int, msg: Any) -> None:
-        while len(self.in_flight) >= self.in_flight_limit:
-            wait([self.in_flight.popleft()])
-        future = self.pool.submit(self.decode, msg)
-        self.futures[index] = future
-        self.in_flight.append(future)
-
-    def release(self, index: int) -> None:
-        self.futures.pop(index, None)
-
-    def image(self, index: int) -> Future | None:
-        """The decoded image of message `index` (a future), or None if it was not kept."""
-        if index not in self.futures:
-            held = next((msg for k, _, msg in self.undecided if k == index), None)
-            if held is None:
-                return None
-            self._submit(index, held)
-        return self.futures[index]
 
 
 # -- worker side ------------------------------------------------------------------------------
@@ -657,15 +548,15 @@ def process_recording(job: RecordingJob) -> dict[str, Any]:
     progress = (lambda *message: job.progress.put((job.index, *message))) if job.progress is not None else None
     started = time.perf_counter()
     try:
-        with open_recording(job.path) as recording:
+        with open_recording(job.path) as recording, RecordingIngest(job.config, recording, progress) as ingest:
             record["kind"] = recording.kind
-            result = RecordingIngest(job.config, recording, progress).run()
-        record.update(result.stats, action_names=result.action_names)
-        if progress:
-            progress("start", "write", 0)
-        with lerobot_io.fresh_dir(job.episode_dir) as root:
-            episodes = ((e.frames, e.task) for e in result.episodes)
-            lerobot_io.write_dataset(root, dataset_spec(job.config, result.action_names), episodes)
+            result = ingest.run()
+            record.update(result.stats, action_names=result.action_names)
+            if progress:
+                progress("start", "write", 0)
+            with lerobot_io.fresh_dir(job.episode_dir) as root:
+                episodes = ((e.frames, e.task) for e in result.episodes)
+                lerobot_io.write_dataset(root, dataset_spec(job.config, result.action_names), episodes)
         record.update(status=OK, episode_spans=[[e.start_ns, e.end_ns, len(e.frames[SOURCE_TIME])] for e in result.episodes])
     except BagInputError as err:
         record.update(status=ERROR, error=err.as_dict())
