@@ -1,7 +1,8 @@
 """Benchmark how `regenerate` scales with workers, on the local executor and on Ray, in one run.
 
 Prints frames per second for 1 and 2 workers on each executor, the scaling ratio from 1 to 2
-workers (target >= 1.8x on 2 cores) and Ray's overhead against the local executor. The input is
+workers (target >= 1.8x on 2 cores), the ceiling the cores allow (a single worker is already
+more than one thread) and Ray's overhead against the local executor. The input is
 the raw folder's files copied `--copies` times (default 3: 21 demos of the shared fixture), so
 that start-up and the final merge weigh as little as they do on real collections.
 
@@ -47,6 +48,7 @@ def main() -> None:
     import ray
 
     seconds: dict[tuple[str, int], float] = {}
+    cores_busy: dict[int, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "raw"
         raw.mkdir()
@@ -64,12 +66,19 @@ def main() -> None:
                     if name == "ray":
                         ray.shutdown()
                 seconds[name, workers] = s
+                if name == "local":
+                    cores_busy[workers] = cpu_s / s
                 # A single worker is already more than one thread (renderer, video encoder), so
                 # the cores it keeps busy bound what a second worker can add on 2 cores.
                 cores = f"  {cpu_s / s:.2f} cores busy" if name == "local" else ""
                 print(f"{name:5s} {workers} worker(s): {s:7.1f} s  {frames / s:5.2f} frames/s{cores}", flush=True)
+    # Two workers can at best keep all cores busy: with one worker keeping c cores busy, the
+    # scaling on n cores is at most min(2, n / c).
+    ceiling = min(2.0, (os.cpu_count() or 1) / cores_busy[1])
+    print(f"ceiling on {os.cpu_count()} cores: min(2, {os.cpu_count()} / {cores_busy[1]:.2f} cores busy with 1 worker) = {ceiling:.2f}x")
     for name in ("local", "ray"):
-        print(f"{name}: scaling 1 -> 2 workers {seconds[name, 1] / seconds[name, 2]:.2f}x (target >= 1.8x on 2 cores)")
+        scaling = seconds[name, 1] / seconds[name, 2]
+        print(f"{name}: scaling 1 -> 2 workers {scaling:.2f}x (target >= 1.8x on 2 cores; {scaling / ceiling:.0%} of the ceiling)")
     for workers in (1, 2):
         print(f"ray overhead vs local, {workers} worker(s): {seconds['ray', workers] / seconds['local', workers] - 1:+.1%}")
 

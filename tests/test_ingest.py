@@ -373,6 +373,10 @@ def test_resume_continues_without_redoing_or_duplicating(containers, tmp_path):
     written = first_result.read_text()
     with pytest.raises(lerobot_io.OutputExistsError, match="--resume"):
         IngestStage(config(paths, out)).run()
+    other_settings = IngestConfig.from_mapping(franka_mapping(fps=10), paths=paths[:1], out=out, resume=True)
+    with pytest.raises(ValueError, match=r"other settings \(config\.fps, paths\); use --overwrite"):
+        IngestStage(other_settings).run()
+    assert first_result.read_text() == written
     resumed = IngestConfig.from_mapping(franka_mapping(), paths=paths, out=out, resume=True)
     outcome = IngestStage(resumed).run()
     assert outcome.ok and lerobot_io.read_info(out)["total_episodes"] == 2

@@ -11,13 +11,11 @@ workers."""
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +25,10 @@ import yaml
 
 from dvla_data import lerobot_io
 from dvla_data.executors import LocalExecutor, SerialExecutor, ShardFailure
-from dvla_data.progress import ShardProgress
 from dvla_data.reports import validate_report
 from dvla_data.sources.bags import BagInputError, Recording, find_recordings, open_recording
 from dvla_data.stages.ingest_images import StreamedImages
+from dvla_data.stages.sharded import ShardedRun
 from dvla_data.sources.ros_messages import (
     CAMERA_TYPES,
     JOINT_STATE,
@@ -601,66 +599,26 @@ class IngestStage:
             executor = LocalExecutor(config.workers) if config.workers > 1 else SerialExecutor()
         started = time.perf_counter()
         paths = find_recordings(config.paths)
-        output = lerobot_io.StagedOutput.prepare(config.out, overwrite=config.overwrite, resume=config.resume)
-        if config.resume and output.published and not output.staging.joinpath("config.json").exists():
-            shutil.rmtree(output.staging, ignore_errors=True)
-            report = lerobot_io.read_meta_json(output.out, "ingest_report")
-            return IngestOutcome(out=output.out, report=report, errors=report["errors"])
-        self._check_settings(output.staging)
+        run = ShardedRun(self.name, config.out, overwrite=config.overwrite, resume=config.resume)
+        report = run.published_report()
+        if report is not None:
+            return IngestOutcome(out=run.output.out, report=report, errors=report["errors"])
+        run.check_settings(config.fingerprint())
 
-        jobs = [RecordingJob(index=i, path=p, config=config, staging=output.staging) for i, p in enumerate(paths)]
-        records = self._resumed_records(jobs)
-        todo = [job for job in jobs if job.index not in records]
-        names = {job.index: job.path.name for job in jobs}
-        with ShardProgress(progress, names, len(records), executor, overall="recordings") as relay:
-            todo = [replace(job, progress=relay.queue) for job in todo]
-            for job, record in executor.run(process_recording, todo, poll=relay.drain):
-                if isinstance(record, ShardFailure):
-                    # The worker died on every attempt: whatever it left in staging is ignored.
-                    error = {"path": str(job.path), "topic": None, "field": None, "error": record.error}
-                    record = {"index": job.index, "path": str(job.path), "status": ERROR, "error": error, "seconds": 0.0}
-                    relay.show((job.index, "done"))
-                records[record["index"]] = record
-        ordered = [records[job.index] for job in jobs]
+        jobs = [RecordingJob(index=i, path=p, config=config, staging=run.staging) for i, p in enumerate(paths)]
+        ordered = run.run_shards(
+            executor, process_recording, jobs, finished=_finished, failed=_failed,
+            names={job.index: job.path.name for job in jobs}, overall="recordings", progress=progress,
+        )
         _reject_mismatched_actions(ordered)
         errors = [r["error"] for r in ordered if r["status"] == ERROR]
         report = build_report(config, ordered, errors, time.perf_counter() - started)
         kept = [r for r in ordered if r["status"] == OK]
         if not kept:  # nothing to resume from: leave no trace
-            shutil.rmtree(output.staging, ignore_errors=True)
+            run.discard()
             return IngestOutcome(out=None, report=report, errors=errors or [{"path": None, "topic": None, "field": None, "error": "no recording was ingested"}])
-        merged = output.staging / "merged"
-        with lerobot_io.fresh_dir(merged):
-            lerobot_io.merge_datasets([jobs[r["index"]].episode_dir for r in kept], merged)
-            self._write_metadata(merged, kept, report)
-        output.publish(merged)
-        return IngestOutcome(out=output.out, report=report, errors=errors)
-
-    def _check_settings(self, staging: Path) -> None:
-        path = staging / "config.json"
-        wanted = json.loads(json.dumps(self.config.fingerprint()))
-        if path.exists():
-            found = json.loads(path.read_text())
-            if found != wanted:
-                changed = sorted(k for k in wanted["config"] if found.get("config", {}).get(k) != wanted["config"][k])
-                if found.get("paths") != wanted["paths"]:
-                    changed.append("input paths")
-                raise ValueError(f"cannot resume {staging}: it was started with other settings ({', '.join(changed)}); use --overwrite")
-        else:
-            lerobot_io.write_json_atomic(path, wanted)
-
-    def _resumed_records(self, jobs: list[RecordingJob]) -> dict[int, dict[str, Any]]:
-        """Results of recordings ingested by an earlier, interrupted run; half-done and failed
-        ones are redone (a failed file may have been fixed since)."""
-        records = {}
-        for job in jobs:
-            if job.result_path.exists():
-                record = json.loads(job.result_path.read_text())
-                if record["path"] == str(job.path) and record["status"] == OK and lerobot_io.is_dataset(job.episode_dir):
-                    records[job.index] = record
-                    continue
-            shutil.rmtree(job.episode_dir, ignore_errors=True)
-        return records
+        out = run.publish([jobs[r["index"]].episode_dir for r in kept], lambda root: self._write_metadata(root, kept, report))
+        return IngestOutcome(out=out, report=report, errors=errors)
 
     def _write_metadata(self, root: Path, kept: list[dict[str, Any]], report: dict[str, Any]) -> None:
         config = self.config
@@ -699,6 +657,17 @@ class IngestStage:
                 "settings": config.to_mapping(),
             },
         )
+
+
+def _finished(job: RecordingJob, record: dict[str, Any]) -> bool:
+    """A recording an earlier, interrupted run ingested; half-done and failed ones are redone
+    (a failed file may have been fixed since)."""
+    return record["path"] == str(job.path) and record["status"] == OK and lerobot_io.is_dataset(job.episode_dir)
+
+
+def _failed(job: RecordingJob, failure: ShardFailure) -> dict[str, Any]:
+    error = {"path": str(job.path), "topic": None, "field": None, "error": failure.error}
+    return {"index": job.index, "path": str(job.path), "status": ERROR, "error": error, "seconds": 0.0}
 
 
 def _reject_mismatched_actions(records: list[dict[str, Any]]) -> None:

@@ -10,10 +10,8 @@ resumes demo by demo; at the end the episodes are merged in input order and publ
 
 from __future__ import annotations
 
-import json
-import shutil
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +19,9 @@ import numpy as np
 
 from dvla_data import lerobot_io
 from dvla_data.executors import LocalExecutor, ShardFailure
-from dvla_data.progress import ShardProgress
 from dvla_data.reports import validate_report
 from dvla_data.sources.demo_files import LIBERO, DemoFile, DemoInputError, find_demo_files, load_demo, open_demo_file
+from dvla_data.stages.sharded import ShardedRun
 from dvla_data.stages.noop_filter import AT_REST, OPENVLA, NoopFilter
 
 AUTO = "auto"
@@ -205,40 +203,27 @@ class RegenerateStage:
             from dvla_data.sim.envs import resolve_libero_assets
 
             resolve_libero_assets(config.libero_assets)  # fail before any work, with the fix
-        output = lerobot_io.StagedOutput.prepare(config.out, overwrite=config.overwrite, resume=config.resume)
-        if config.resume and output.published and not output.staging.joinpath("config.json").exists():
-            shutil.rmtree(output.staging, ignore_errors=True)
-            report = lerobot_io.read_meta_json(output.out, "regenerate_report")
-            return RegenerateOutcome(out=output.out, report=report, errors=report["errors"])
-        self._check_settings(output.staging)
+        run = ShardedRun(self.name, config.out, overwrite=config.overwrite, resume=config.resume)
+        report = run.published_report()
+        if report is not None:
+            return RegenerateOutcome(out=run.output.out, report=report, errors=report["errors"])
+        run.check_settings(config.fingerprint())
 
         jobs = [
-            DemoJob(index=i, file=f, demo_key=key, config=config, staging=output.staging)
+            DemoJob(index=i, file=f, demo_key=key, config=config, staging=run.staging)
             for i, (f, key) in enumerate((f, key) for f in files for key in f.demo_keys)
         ]
-        records = self._resumed_records(jobs)
-        todo = [job for job in jobs if job.index not in records]
-        names = {job.index: f"demo {job.index}" for job in jobs}
-        with ShardProgress(progress, names, len(records), executor, overall="demos") as relay:
-            todo = [replace(job, progress=relay.queue) for job in todo]
-            for job, record in executor.run(process_demo, todo, poll=relay.drain):
-                if isinstance(record, ShardFailure):
-                    # The worker died on every attempt: whatever it left in staging is ignored.
-                    record = {**_job_record(job), "status": ERROR, "error": record.error, "attempts": record.attempts, "seconds": 0.0}
-                    relay.show((job.index, "done"))
-                records[record["index"]] = record
-        ordered = [records[job.index] for job in jobs]
+        ordered = run.run_shards(
+            executor, process_demo, jobs, finished=_finished, failed=_failed,
+            names={job.index: f"demo {job.index}" for job in jobs}, overall="demos", progress=progress,
+        )
         errors = file_errors + [_error_entry(r) for r in ordered if r["status"] == ERROR]
         report = build_report(config, files, ordered, errors, time.perf_counter() - started)
         kept = [r for r in ordered if r["status"] == KEPT]
         if not kept:
             return RegenerateOutcome(out=None, report=report, errors=errors or [{"error": "no demo was kept"}])
-        merged = output.staging / "merged"
-        with lerobot_io.fresh_dir(merged):
-            lerobot_io.merge_datasets([jobs[r["index"]].episode_dir for r in kept], merged)
-            self._write_metadata(merged, files, kept, report)
-        output.publish(merged)
-        return RegenerateOutcome(out=output.out, report=report, errors=errors)
+        out = run.publish([jobs[r["index"]].episode_dir for r in kept], lambda root: self._write_metadata(root, files, kept, report))
+        return RegenerateOutcome(out=out, report=report, errors=errors)
 
     def _discover(self) -> tuple[list[DemoFile], list[dict[str, Any]]]:
         files, errors = [], []
@@ -254,30 +239,6 @@ class RegenerateStage:
         if len(fps) > 1:
             raise DemoInputError(self.config.raw, f"files have different control frequencies {sorted(fps)}: regenerate them separately")
         return files, errors
-
-    def _check_settings(self, staging: Path) -> None:
-        path = staging / "config.json"
-        wanted = self.config.fingerprint()
-        if path.exists():
-            found = json.loads(path.read_text())
-            if found != wanted:
-                changed = sorted(k for k in wanted if found.get(k) != wanted[k])
-                raise ValueError(f"cannot resume {staging}: it was started with other settings ({', '.join(changed)}); use --overwrite")
-        else:
-            lerobot_io.write_json_atomic(path, wanted)
-
-    def _resumed_records(self, jobs: list[DemoJob]) -> dict[int, dict[str, Any]]:
-        """Results of demos finished by an earlier, interrupted run; half-done ones are redone."""
-        records = {}
-        for job in jobs:
-            if job.result_path.exists():
-                record = json.loads(job.result_path.read_text())
-                same_demo = (record["source_file"], record["demo_key"]) == (str(job.file.path), job.demo_key)
-                if same_demo and (record["status"] != KEPT or lerobot_io.is_dataset(job.episode_dir)):
-                    records[job.index] = record
-                    continue
-            shutil.rmtree(job.episode_dir, ignore_errors=True)
-        return records
 
     def _write_metadata(self, root: Path, files: list[DemoFile], kept: list[dict], report: dict) -> None:
         from dvla_data.sim.envs import CAMERAS
@@ -304,6 +265,16 @@ class RegenerateStage:
                 "settings": self.config.fingerprint(),
             },
         )
+
+
+def _finished(job: DemoJob, record: dict[str, Any]) -> bool:
+    """A demo an earlier, interrupted run finished (half-done ones are redone)."""
+    same_demo = (record["source_file"], record["demo_key"]) == (str(job.file.path), job.demo_key)
+    return same_demo and (record["status"] != KEPT or lerobot_io.is_dataset(job.episode_dir))
+
+
+def _failed(job: DemoJob, failure: ShardFailure) -> dict[str, Any]:
+    return {**_job_record(job), "status": ERROR, "error": failure.error, "attempts": failure.attempts, "seconds": 0.0}
 
 
 def _error_entry(record: dict[str, Any]) -> dict[str, Any]:
