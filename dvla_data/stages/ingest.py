@@ -28,7 +28,7 @@ from dvla_data.executors import LocalExecutor, SerialExecutor, ShardFailure
 from dvla_data.reports import validate_report
 from dvla_data.sources.bags import BagInputError, Recording, find_recordings, open_recording
 from dvla_data.stages.ingest_images import StreamedImages
-from dvla_data.stages.sharded import ShardedRun
+from dvla_data.stages.sharded import ShardedOutcome, ShardedRun
 from dvla_data.sources.ros_messages import (
     CAMERA_TYPES,
     JOINT_STATE,
@@ -568,17 +568,6 @@ def process_recording(job: RecordingJob) -> dict[str, Any]:
 
 
 # -- driver side ------------------------------------------------------------------------------
-@dataclass
-class IngestOutcome:
-    out: Path | None
-    report: dict[str, Any]
-    errors: list[dict[str, Any]] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return not self.errors and self.out is not None
-
-
 class IngestStage:
     """Recordings -> one LeRobot dataset, plus `meta/dvla/ingest_report.json`."""
 
@@ -587,7 +576,7 @@ class IngestStage:
     def __init__(self, config: IngestConfig):
         self.config = config
 
-    def run(self, executor: LocalExecutor | None = None, progress: Any = None) -> IngestOutcome:
+    def run(self, executor: LocalExecutor | None = None, progress: Any = None) -> ShardedOutcome:
         """Raises BagInputError (a path that is not there / holds no recordings), IngestConfigError,
         OutputExistsError before any work; per-recording problems end up in the report."""
         config = self.config
@@ -602,7 +591,7 @@ class IngestStage:
         run = ShardedRun(self.name, config.out, overwrite=config.overwrite, resume=config.resume)
         report = run.published_report()
         if report is not None:
-            return IngestOutcome(out=run.output.out, report=report, errors=report["errors"])
+            return ShardedOutcome(out=run.output.out, report=report, errors=report["errors"])
         run.check_settings(config.fingerprint())
 
         jobs = [RecordingJob(index=i, path=p, config=config, staging=run.staging) for i, p in enumerate(paths)]
@@ -616,9 +605,9 @@ class IngestStage:
         kept = [r for r in ordered if r["status"] == OK]
         if not kept:  # nothing to resume from: leave no trace
             run.discard()
-            return IngestOutcome(out=None, report=report, errors=errors or [{"path": None, "topic": None, "field": None, "error": "no recording was ingested"}])
+            return ShardedOutcome(out=None, report=report, errors=errors or [{"path": None, "topic": None, "field": None, "error": "no recording was ingested"}])
         out = run.publish([jobs[r["index"]].episode_dir for r in kept], lambda root: self._write_metadata(root, kept, report))
-        return IngestOutcome(out=out, report=report, errors=errors)
+        return ShardedOutcome(out=out, report=report, errors=errors)
 
     def _write_metadata(self, root: Path, kept: list[dict[str, Any]], report: dict[str, Any]) -> None:
         config = self.config

@@ -11,7 +11,7 @@ resumes demo by demo; at the end the episodes are merged in input order and publ
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +21,7 @@ from dvla_data import lerobot_io
 from dvla_data.executors import LocalExecutor, ShardFailure
 from dvla_data.reports import validate_report
 from dvla_data.sources.demo_files import LIBERO, DemoFile, DemoInputError, find_demo_files, load_demo, open_demo_file
-from dvla_data.stages.sharded import ShardedRun
+from dvla_data.stages.sharded import ShardedOutcome, ShardedRun
 from dvla_data.stages.noop_filter import AT_REST, OPENVLA, NoopFilter
 
 AUTO = "auto"
@@ -175,17 +175,6 @@ def _episode_arrays(frames: dict[str, list]) -> dict[str, np.ndarray]:
 
 
 # -- driver side ------------------------------------------------------------------------------
-@dataclass
-class RegenerateOutcome:
-    out: Path | None
-    report: dict[str, Any]
-    errors: list[dict[str, Any]] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return not self.errors and self.out is not None
-
-
 class RegenerateStage:
     """Raw demo files -> one LeRobot dataset, plus `meta/dvla/regenerate_report.json`."""
 
@@ -194,7 +183,7 @@ class RegenerateStage:
     def __init__(self, config: RegenerateConfig):
         self.config = config
 
-    def run(self, executor: LocalExecutor | None = None, progress: Any = None) -> RegenerateOutcome:
+    def run(self, executor: LocalExecutor | None = None, progress: Any = None) -> ShardedOutcome:
         config = self.config
         executor = executor or LocalExecutor(config.workers)
         started = time.perf_counter()
@@ -206,7 +195,7 @@ class RegenerateStage:
         run = ShardedRun(self.name, config.out, overwrite=config.overwrite, resume=config.resume)
         report = run.published_report()
         if report is not None:
-            return RegenerateOutcome(out=run.output.out, report=report, errors=report["errors"])
+            return ShardedOutcome(out=run.output.out, report=report, errors=report["errors"])
         run.check_settings(config.fingerprint())
 
         jobs = [
@@ -221,9 +210,9 @@ class RegenerateStage:
         report = build_report(config, files, ordered, errors, time.perf_counter() - started)
         kept = [r for r in ordered if r["status"] == KEPT]
         if not kept:
-            return RegenerateOutcome(out=None, report=report, errors=errors or [{"error": "no demo was kept"}])
+            return ShardedOutcome(out=None, report=report, errors=errors or [{"error": "no demo was kept"}])
         out = run.publish([jobs[r["index"]].episode_dir for r in kept], lambda root: self._write_metadata(root, files, kept, report))
-        return RegenerateOutcome(out=out, report=report, errors=errors)
+        return ShardedOutcome(out=out, report=report, errors=errors)
 
     def _discover(self) -> tuple[list[DemoFile], list[dict[str, Any]]]:
         files, errors = [], []

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,20 @@ from dvla_data.executors import ShardFailure
 from dvla_data.progress import ShardProgress
 
 SETTINGS = "config.json"  # in the staging folder: the settings the run was started with
+
+
+@dataclass
+class ShardedOutcome:
+    """What a sharded stage's run made: the published dataset (None if nothing was kept), its
+    report, and the errors (bad inputs, shards that failed for good)."""
+
+    out: Path | None
+    report: dict[str, Any]
+    errors: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.errors and self.out is not None
 
 
 def changed_settings(found: dict[str, Any], wanted: dict[str, Any], prefix: str = "") -> list[str]:
