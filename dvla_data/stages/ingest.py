@@ -27,8 +27,6 @@ from dvla_data import lerobot_io
 from dvla_data.executors import LocalExecutor, SerialExecutor, ShardFailure
 from dvla_data.reports import validate_report
 from dvla_data.sources.bags import BagInputError, Recording, find_recordings, open_recording
-from dvla_data.stages.ingest_images import StreamedImages
-from dvla_data.stages.sharded import ShardedOutcome, ShardedRun
 from dvla_data.sources.ros_messages import (
     CAMERA_TYPES,
     JOINT_STATE,
@@ -40,6 +38,8 @@ from dvla_data.sources.ros_messages import (
     numeric_vector,
     resize_rgb,
 )
+from dvla_data.stages.ingest_images import StreamedImages
+from dvla_data.stages.sharded import ShardedOutcome, ShardedRun
 from dvla_data.sync import NS, Selection, Stream, as_of, default_max_age_ns, estimate_rate, frame_clock
 
 HEADER, LOG = "header", "log"
@@ -385,6 +385,7 @@ class RecordingIngest:
         action_names = self.action_names(frames[ACTION_FEATURE].shape[1])
         frames[SOURCE_TIME] = clock[kept].reshape(-1, 1)
         cameras = {name: (by_name[name].topic, self._decoder(by_name[name])) for name in self.config.cameras}
+        self.close()  # a second run's images replace the first's
         self._images = StreamedImages(
             self.recording, cameras, {name: selections[name].index[kept] for name in cameras}, self.error, decode_threads()
         )

@@ -43,7 +43,6 @@ class StreamedImages:
         self.recording = recording
         self.cameras = dict(cameras)
         self.error = error
-        self.frames = len(next(iter(chosen.values()))) if chosen else 0
         # per topic: message index -> [(feature, positions of the frames taking it)]
         self.needed: dict[str, dict[int, list[tuple[str, np.ndarray]]]] = {}
         for feature, indices in chosen.items():
@@ -53,7 +52,7 @@ class StreamedImages:
             topic = self.cameras[feature][0]
             for k, positions in zip(unique.tolist(), groups):
                 self.needed.setdefault(topic, {}).setdefault(k, []).append((feature, positions))
-        self.slots: dict[str, list[tuple[int, Future] | None]] = {f: [None] * self.frames for f in chosen}
+        self.slots: dict[str, list[tuple[int, Future] | None]] = {f: [None] * len(indices) for f, indices in chosen.items()}
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="decode")
         self._lock = threading.Condition()
         self._consumed = -1  # the latest frame the writer has asked for

@@ -21,8 +21,8 @@ from dvla_data import lerobot_io
 from dvla_data.executors import LocalExecutor, ShardFailure
 from dvla_data.reports import validate_report
 from dvla_data.sources.demo_files import LIBERO, DemoFile, DemoInputError, find_demo_files, load_demo, open_demo_file
-from dvla_data.stages.sharded import ShardedOutcome, ShardedRun
 from dvla_data.stages.noop_filter import AT_REST, OPENVLA, NoopFilter
+from dvla_data.stages.sharded import ShardedOutcome, ShardedRun
 
 AUTO = "auto"
 IMAGE_CONVENTION = (
@@ -165,8 +165,10 @@ def process_demo(job: DemoJob) -> dict[str, Any]:
     return record
 
 
-def _episode_arrays(frames: dict[str, list]) -> dict[str, np.ndarray]:
-    arrays = {feature: np.stack(frames[cam]) for cam, feature in CAMERA_FEATURES.items()}
+def _episode_arrays(frames: dict[str, list]) -> dict[str, Any]:
+    # Cameras stay lists of per-frame images (the writer takes those): stacking them would fill
+    # an episode-sized array for nothing.
+    arrays: dict[str, Any] = {feature: frames[cam] for cam, feature in CAMERA_FEATURES.items()}
     arrays["observation.state"] = np.asarray(frames["state"], dtype=np.float32)
     arrays[JOINT_FEATURE] = np.asarray(frames["joint_pos"], dtype=np.float32)
     arrays["action"] = np.asarray(frames["action"], dtype=np.float32)
